@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from fcgf6d.bundle import ModelBundle, ObjectEntry
 from fcgf6d.features import compute_features
 from fcgf6d.matching import mutual_nearest
-from fcgf6d.registration import ConfidenceModel, RegistrationConfig, confidence_features, refine_icp, register
+from fcgf6d.registration import ConfidenceModel, Registration, RegistrationConfig, confidence_features, refine_icp, register_hypotheses
 from fcgf6d.geometry import backproject, fill_depth_holes, sample_indices, voxelize
 
 __all__ = [
@@ -48,6 +48,10 @@ class EstimatorConfig(BaseModel):
     # points (for weaker features: k = 8 doubled ADD(S)-0.1d of the CPU demo model on its
     # calibration renders, so its checkpoint records it, see PoseEstimator).
     matching_top_k: int = Field(1, ge=1)
+    # > 1: RANSAC keeps this many distinct poses and the one of highest confidence (visible-surface
+    # agreement with the depth, inliers, residuals) wins; 1 = the pose with most inliers (paper).
+    hypotheses: int = Field(1, ge=1, le=64)
+    refine_hypotheses: int = Field(2, ge=1, description="with refine: ICP on this many most confident candidates")
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
     seed: int = 0
@@ -92,6 +96,7 @@ class PreparedScene:
     pixels: (M, 2) int32 [row, col] of each point.
     coords: (M, 3) int32 voxel coordinates.
     depth_mm: (H, W) float32 depth used for refinement and confidence (hole-filled if enabled).
+    full_cloud_mm: (P, 3) float32 every depth pixel back-projected, made on first use by ICP.
     """
 
     points_mm: np.ndarray
@@ -102,6 +107,7 @@ class PreparedScene:
     K: np.ndarray
     timings_ms: dict[str, float] = field(default_factory=dict)
     crops: list[SceneCrop] = field(default_factory=list)
+    full_cloud_mm: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -308,6 +314,7 @@ class PoseEstimator:
             inlier_distance_mm=self.cfg.inlier_voxels * voxel,
             max_iterations=self.cfg.ransac_iterations,
             seed=self.cfg.seed,
+            hypotheses=self.cfg.hypotheses,
             # The batched torch RANSAC runs where the network runs (the GPU when there is one).
             device=self.bundle.device.type if self.cfg.registration_backend == "torch" else None,
         )
@@ -322,26 +329,29 @@ class PoseEstimator:
                 sub_feats = feats[torch.as_tensor(np.flatnonzero(keep), device=feats.device)]
                 pairs = mutual_nearest(entry.features, sub_feats, budget_mb=self.cfg.matching_budget_mb, top_k=self.cfg.matching_top_k)
                 pairs = pairs.cpu().numpy()
-                reg = register(obj_points, scene.points_mm[scene_idx].astype(np.float64), pairs, reg_cfg)
+                candidates = register_hypotheses(obj_points, scene.points_mm[scene_idx].astype(np.float64), pairs, reg_cfg)
                 timings["registration"] += (time.perf_counter() - start) * 1e3
-                if not reg.ok:
+                if not candidates[0].ok:
                     break
-                R, t = reg.R, reg.t
+                # Verification: of the candidate poses, the one the depth image supports best; with
+                # refine, ICP polishes the most confident few and the best of those wins.
+                scored = [self._score(scene, reg, reg.R, reg.t, obj_points, obj_normals, len(pairs)) for reg in candidates]
                 if refine:
+                    order = sorted(range(len(scored)), key=lambda i: -scored[i][0])[: self.cfg.refine_hypotheses]
                     start = time.perf_counter()
-                    R, t = self._refine(scene, obj_points, obj_normals, R, t)
+                    scored = [
+                        self._score(scene, candidates[i], *self._refine(scene, obj_points, obj_normals, scored[i][1], scored[i][2]),
+                                    obj_points, obj_normals, len(pairs))
+                        for i in order
+                    ]
                     timings["refine"] += (time.perf_counter() - start) * 1e3
-                features = confidence_features(
-                    reg, obj_points, obj_normals, R, t, scene.depth_mm, scene.K, tol_mm=self.cfg.inlier_voxels * voxel,
-                    n_pairs=len(pairs),
-                )
-                confidence = float(self.confidence_model(features))
+                confidence, R, t, features, inlier_count = max(scored, key=lambda c: c[0])
                 if confidence < min_confidence or (results and confidence < self.instance_threshold):
                     break
                 results.append(
                     PoseResult(
                         entry.id, entry.name, len(results), np.asarray(R, np.float64), np.asarray(t, np.float64),
-                        confidence, int(reg.inlier_count), tuple(float(v) for v in features),
+                        confidence, int(inlier_count), tuple(float(v) for v in features),
                     )
                 )
                 # Remove the scene points the accepted pose explains, then look for another instance.
@@ -350,12 +360,25 @@ class PoseEstimator:
                 active[scene_idx[near]] = False
         return results
 
+    def _score(
+        self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray,
+        obj_points: np.ndarray, obj_normals: np.ndarray, n_pairs: int,
+    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, int]:
+        """(confidence, R, t, evidence features, inliers) of the pose (R, t) found by `reg`."""
+        features = confidence_features(
+            reg, obj_points, obj_normals, R, t, scene.depth_mm, scene.K,
+            tol_mm=self.cfg.inlier_voxels * self.bundle.preprocess.voxel_mm, n_pairs=n_pairs,
+        )
+        return float(self.confidence_model(features)), R, t, features, reg.inlier_count
+
     def _refine(self, scene: PreparedScene, obj_points: np.ndarray, obj_normals: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Point-to-plane ICP of the model against the full-resolution depth around the pose."""
         posed = obj_points @ R.T + t
         lo, hi = posed.min(0), posed.max(0)
         margin = 0.25 * float(np.linalg.norm(hi - lo))
-        cloud = backproject(scene.depth_mm, scene.K, 1.0).points_mm
+        if scene.full_cloud_mm is None:  # back-projected once per frame, however many poses refine
+            scene.full_cloud_mm = backproject(scene.depth_mm, scene.K, 1.0).points_mm
+        cloud = scene.full_cloud_mm
         keep = np.all((cloud >= lo - margin) & (cloud <= hi + margin), axis=1)
         if keep.sum() < 10:
             return R, t

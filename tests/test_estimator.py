@@ -140,6 +140,25 @@ def test_object_not_in_view_gets_a_low_confidence(scene) -> None:
     assert poses and poses[0].confidence > estimator.instance_threshold
 
 
+def test_verifying_several_hypotheses_never_lowers_the_confidence(scene) -> None:
+    """hypotheses=8 draws the same hypotheses as hypotheses=1 (same seed) and more, and keeps
+    the most confident of its distinct best ones: on this frame no object loses confidence."""
+    frame, catalogue, twice = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(4))
+    one = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=3000))
+    several = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=3000, hypotheses=8))
+    prepared = one.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
+    feats = oracle(prepared)
+    ids = sorted({i.obj_id for i in frame.instances if i.visib_fract > 0.3})
+    single, _, _ = one.solve(prepared, feats, objects=ids)
+    verified, _, _ = several.solve(prepared, feats, objects=ids)
+    assert [p.object_id for p in verified] == [p.object_id for p in single]
+    for a, b in zip(single, verified):
+        assert b.confidence >= a.confidence - 1e-9, (a.object_id, a.confidence, b.confidence)
+    errors = [_errors([p], frame, bundle, p.object_id)[0] for p in verified]
+    assert np.mean([e < 0.1 * bundle.objects[p.object_id].diameter_mm for e, p in zip(errors, verified)]) >= 0.75
+
+
 def test_unknown_object_and_bad_arguments_raise(scene) -> None:
     frame, catalogue, _ = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(3))

@@ -20,6 +20,7 @@ from fcgf6d.registration import (
     refine_icp,
     refit_on_inliers,
     register,
+    register_hypotheses,
     roc_auc,
     visible_surface_agreement,
 )
@@ -129,6 +130,46 @@ def test_backends_agree_on_easy_case(ape_points, pose) -> None:
     a, b = results
     assert _rotation_deg(a.R, b.R) < 0.2 and np.linalg.norm(a.t - b.t) < 0.2
     assert abs(a.inlier_count - b.inlier_count) <= 2
+
+
+def test_hypotheses_keep_a_runner_up_that_the_depth_image_prefers(ape_points, pose, rendered) -> None:
+    """The most-inlier pose is a wrong one that is not in the depth image; the true pose has
+    fewer inliers. Both come back, the wrong one first; the visible-surface evidence of the
+    confidence ranks the true one higher."""
+    src, normals = ape_points
+    R, t = pose
+    R_wrong = Rotation.from_euler("y", 120, degrees=True).as_matrix() @ R
+    t_wrong = t + np.array([60.0, 0.0, 0.0])
+    rng = np.random.default_rng(8)
+    dst_true = src @ R.T + t + rng.normal(0, 0.3, src.shape)
+    dst_wrong = src @ R_wrong.T + t_wrong + rng.normal(0, 0.3, src.shape)
+    dst = np.vstack([dst_true, dst_wrong, rng.uniform(dst_true.min(0), dst_true.max(0), src.shape)])
+    n = len(src)
+    pick = rng.choice(n, 600, replace=False)
+    pairs = np.concatenate([
+        np.stack([pick[:150], pick[:150]], 1),                 # true pose: 150 inliers
+        np.stack([pick[150:400], n + pick[150:400]], 1),       # wrong pose: 250 inliers
+        np.stack([pick[400:], 2 * n + rng.integers(0, n, 200)], 1),  # outliers
+    ])
+    cfg = RegistrationConfig(max_iterations=20000, seed=1, hypotheses=4)
+    found = register_hypotheses(src, dst, pairs, cfg)
+    assert 2 <= len(found) <= 4 and all(r.ok for r in found)
+    assert _rotation_deg(found[0].R, R_wrong) < 1.0 and found[0].inlier_count >= 240
+    true_hits = [i for i, r in enumerate(found) if _rotation_deg(r.R, R) < 1.0 and np.linalg.norm(r.t - t) < 1.0]
+    assert len(true_hits) == 1 and 140 <= found[true_hits[0]].inlier_count <= 160
+    # The first one is what register() returns, identical to a one-hypothesis search.
+    single = register(src, dst, pairs, cfg)
+    assert np.array_equal(single.R, found[0].R) and single.inlier_count == found[0].inlier_count
+    assert len(register_hypotheses(src, dst, pairs, cfg.model_copy(update={"hypotheses": 1}))) == 1
+    # Distinct: no two returned poses move the object points by less than the inlier distance.
+    for i, a in enumerate(found):
+        for b in found[i + 1:]:
+            assert np.max(np.linalg.norm(src @ (a.R - b.R).T + (a.t - b.t), axis=1)) >= cfg.inlier_distance_mm
+    model = ConfidenceModel.default()
+    conf = [float(model(confidence_features(r, src, normals, r.R, r.t, rendered, K_LMO, tol_mm=4.0))) for r in found]
+    assert conf[true_hits[0]] == max(conf) > conf[0] + 0.2, conf
+    # Open3D gives its single pose.
+    assert len(register_hypotheses(src, dst, pairs, cfg.model_copy(update={"backend": "open3d"}))) == 1
 
 
 def test_torch_backend_is_deterministic_and_takes_tensors(ape_points, pose) -> None:

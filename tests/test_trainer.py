@@ -81,6 +81,33 @@ def test_resume_continues_from_the_saved_step(tiny_samples: Path, tmp_path: Path
     assert straight.step == 6
 
 
+def test_warm_start_loads_the_given_weights_and_refuses_another_architecture(
+    tiny_samples: Path, tmp_path: Path
+) -> None:
+    torch.set_num_threads(1)
+    cfg = tiny_config(tiny_samples, max_steps=2, data__val_dir=None)
+    source = run_training(cfg, tmp_path / "source")
+    # Zero steps of a warm-started run: its deliverables are exactly the source's weights.
+    warm_cfg = tiny_config(tiny_samples, max_steps=2, data__val_dir=None, seed=7,
+                           model__init_from=str(source.run_dir))
+    warm = run_training(warm_cfg, tmp_path / "warm", max_steps=0)
+    cold = run_training(tiny_config(tiny_samples, max_steps=2, data__val_dir=None, seed=7),
+                        tmp_path / "cold", max_steps=0)
+    for name in ("scene_net", "object_net"):
+        a = load_file(str(source.run_dir / f"{name}.safetensors"))
+        b = load_file(str(warm.run_dir / f"{name}.safetensors"))
+        c = load_file(str(cold.run_dir / f"{name}.safetensors"))
+        assert all(torch.equal(a[k], b[k]) for k in a)
+        assert not all(torch.equal(a[k], c[k]) for k in a)  # seed 7 alone gives other weights
+    wider = tiny_config(tiny_samples, max_steps=2, data__val_dir=None, model__init_from=str(source.run_dir),
+                        model__net__out_channels=cfg.model.net.out_channels * 2)
+    with pytest.raises(ValueError, match="does not fit model.net"):
+        run_training(wider, tmp_path / "wider", max_steps=0)
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        run_training(tiny_config(tiny_samples, max_steps=2, data__val_dir=None,
+                                 model__init_from=str(tmp_path / "nowhere")), tmp_path / "x", max_steps=0)
+
+
 def test_learning_rate_schedules() -> None:
     from training.config import OptimConfig
 

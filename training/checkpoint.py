@@ -24,6 +24,7 @@ from fcgf6d.nets import FeaturePair
 from training.config import TrainConfig, config_dict
 
 __all__ = [
+    "init_weights",
     "latest_checkpoint",
     "load_checkpoint",
     "load_run",
@@ -134,6 +135,21 @@ def load_checkpoint(
         tensors = load_file(str(folder / "optimizer.safetensors"), device=str(device))
         optimizer.load_state_dict(tensors_to_optimizer_state(tensors, state["optimizer"]))
     return state
+
+
+def init_weights(model: FeaturePair, folder: str | Path, device: torch.device) -> None:
+    """Warm start: load `scene_net.safetensors` / `object_net.safetensors` from `folder` (a run
+    folder or a store version) into `model`, strictly (a different architecture is an error)."""
+    folder = Path(folder)
+    names = ["object_net"] if model.shared else ["object_net", "scene_net"]
+    for name in names:
+        path = folder / f"{name}.safetensors"
+        if not path.is_file():
+            raise FileNotFoundError(f"model.init_from: {path} does not exist")
+        try:
+            getattr(model, name).load_state_dict(load_file(str(path), device=str(device)))
+        except RuntimeError as exc:  # missing / unexpected keys or shape mismatches
+            raise ValueError(f"model.init_from: {path} does not fit model.net: {exc}") from exc
 
 
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> tuple[TrainConfig, FeaturePair]:

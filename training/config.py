@@ -133,6 +133,11 @@ class ModelConfig(_Section):
     net: UNetConfig = Field(default_factory=UNetConfig)
     shared_weights: bool = Field(False, description="one network for objects and scenes (FCGF's Siamese)")
     normalize_features: bool = Field(False, description="L2-normalise the output features")
+    init_from: str | None = Field(
+        None,
+        description="warm start: a folder holding scene_net.safetensors and object_net.safetensors "
+        "(a run folder or a model-store version) with this same architecture; ignored on --resume",
+    )
 
 
 class OptimConfig(_Section):

@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader
 from fcgf6d.features import make_sparse_batch
 from fcgf6d.nets import FeaturePair
 from fcgf6d.sparse import BatchNorm, SparseTensor
-from training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint, write_run_files
+from training.checkpoint import init_weights, latest_checkpoint, load_checkpoint, save_checkpoint, write_run_files
 from training.config import OptimConfig, TrainConfig
 from training.data import DrawKey, InfiniteDrawSampler, PairDataset, PairSample
 from training.loss import LossPair, compute_loss
@@ -222,15 +222,17 @@ def run_training(
     run_dir = Path(run_dir)
     if ctx.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-    stop_step = min(max_steps or cfg.max_steps, cfg.max_steps)
+    stop_step = min(cfg.max_steps if max_steps is None else max_steps, cfg.max_steps)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     model = FeaturePair(cfg.model.net, cfg.model.shared_weights)
+    checkpoint = latest_checkpoint(run_dir) if resume else None
+    if cfg.model.init_from is not None and checkpoint is None:
+        init_weights(model, cfg.model.init_from, torch.device("cpu"))  # same weights on every rank
     if ctx.world_size > 1 and ctx.device.type == "cuda":
         model = convert_sync_batchnorm(model)
     model.to(ctx.device)
     optimizer = build_optimizer(model.parameters(), cfg.optim)
     start_step = 0
-    checkpoint = latest_checkpoint(run_dir) if resume else None
     if checkpoint is not None:
         state = load_checkpoint(checkpoint, model, optimizer, ctx.device)
         start_step = int(state["step"])

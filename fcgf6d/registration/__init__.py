@@ -20,7 +20,7 @@ from .evidence import (
 )
 from .icp import IcpResult, refine_icp
 from .kabsch import kabsch
-from .register import refit_on_inliers, register
+from .register import refit_on_inliers, register, register_hypotheses
 
 __all__ = [
     "FEATURE_NAMES",
@@ -37,6 +37,7 @@ __all__ = [
     "refine_icp",
     "refit_on_inliers",
     "register",
+    "register_hypotheses",
     "roc_auc",
     "visible_surface_agreement",
 ]

@@ -34,6 +34,11 @@ class RegistrationConfig(BaseModel):
     seed: int = 0
     refit_iterations: int = Field(5, ge=0, description="least-squares refit rounds on the inliers at most")
     min_inliers: int = Field(6, ge=3, description="fewer inliers than this: ok=False")
+    hypotheses: int = Field(
+        1, ge=1, le=64,
+        description="distinct refit poses `register_hypotheses` returns for verification "
+        "(torch backend; Open3D gives its one)",
+    )
     # Torch backend only.
     device: str | None = Field(None, description="None: the device of the point tensors (CPU for numpy)")
     batch_size: int | None = Field(

@@ -19,6 +19,12 @@ One batch of B hypotheses costs a handful of tensor operations:
 Batches start at 256 hypotheses and double up to ``batch_size``; the search stops by Open3D's
 rule after ``log(1 - confidence) / log(1 - w^3)`` hypotheses for the best inlier ratio w so far,
 so an easy problem costs one small batch and a hard one runs in a few large ones.
+
+With ``cfg.hypotheses > 1`` the search also keeps the runners-up (the lowest-cost hypotheses of
+each batch), so that a caller can verify several poses against the depth image: with weak
+features the pose with the most correspondence inliers is often a flipped or shifted fit of a
+partly seen object, while the right one is close behind. The stopping rule then asks for the
+confidence of drawing a pose with half the best one's inlier ratio.
 """
 
 from __future__ import annotations
@@ -51,6 +57,10 @@ class TorchRansacResult:
     t: torch.Tensor  # (3,)
     count: int
     iterations: int
+    # Up to 4 x cfg.hypotheses lowest-cost hypotheses, best first, the best included:
+    # (H, 3, 3) and (H, 3), in the caller's frame. Only the best when cfg.hypotheses == 1.
+    candidates_R: torch.Tensor | None = None
+    candidates_t: torch.Tensor | None = None
 
 
 def required_iterations(inlier_ratio: float, confidence: float, sample_size: int = 3) -> float:
@@ -113,6 +123,30 @@ def _inlier_counts(
     ])
 
 
+def _distinct(
+    costs: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, radius: float, min_shift: float, limit: int
+) -> torch.Tensor:
+    """Indices of up to ``limit`` hypotheses, lowest cost first, each moving the source points by
+    more than ``min_shift`` (mm, bounded by ``||dR||_F * radius + ||dt||``) from every cheaper one
+    kept: greedy non-maximum suppression, so that copies of one pose do not fill the pool.
+
+    costs: (P,); rot: (P, 3, 3); trans: (P, 3). One vector pass over P per kept hypothesis.
+    """
+    order = torch.argsort(costs)
+    flat, trans = rot[order].flatten(1), trans[order]
+    alive = torch.ones(len(order), dtype=torch.bool, device=costs.device)
+    kept: list[int] = []
+    while len(kept) < limit:
+        rest = alive.nonzero()
+        if rest.numel() == 0:
+            break
+        i = int(rest[0, 0])
+        kept.append(i)
+        shift = (flat - flat[i]).norm(dim=1) * radius + (trans - trans[i]).norm(dim=1)
+        alive &= shift > min_shift
+    return order[torch.as_tensor(kept, dtype=torch.long, device=costs.device)]
+
+
 def ransac_torch(
     src: torch.Tensor, dst: torch.Tensor, cfg: RegistrationConfig
 ) -> TorchRansacResult:
@@ -152,6 +186,14 @@ def ransac_torch(
 
     best_count, best_cost = 0, math.inf
     best_rot, best_trans = identity.R, identity.t
+    pool_size = 4 * cfg.hypotheses if cfg.hypotheses > 1 else 0
+    spread = float(src_c.square().sum(1).mean().sqrt())  # RMS radius of the source points
+    # Pool members differ by more than 2 inlier distances or a fifth of that radius: 3-point fits
+    # of one pose scatter by a few mm and would otherwise crowd out the runners-up.
+    min_shift = max(2.0 * thr, 0.2 * spread)
+    pool_costs = torch.empty(0, dtype=dtype, device=device)
+    pool_rot = torch.empty(0, 3, 3, dtype=dtype, device=device)
+    pool_trans = torch.empty(0, 3, dtype=dtype, device=device)
     done, needed = 0, math.inf
     batch = min(_FIRST_BATCH, max_batch)
     while done < cfg.max_iterations and done < needed:
@@ -183,14 +225,24 @@ def ransac_torch(
         rot, trans = rot[close_idx], trans[close_idx]
         coeffs = _hypothesis_coefficients(rot, trans)
         costs = _truncated_costs(coeffs, features, thr_sq, chunk, buffer)
+        if pool_size:
+            pool_costs = torch.cat([pool_costs, costs])
+            pool_rot, pool_trans = torch.cat([pool_rot, rot]), torch.cat([pool_trans, trans])
+            order = _distinct(pool_costs, pool_rot, pool_trans, spread, min_shift, pool_size)
+            pool_costs, pool_rot, pool_trans = pool_costs[order], pool_rot[order], pool_trans[order]
         pick = int(costs.argmin())
         cost = float(costs[pick])
         if cost < best_cost:
             best_cost, best_rot, best_trans = cost, rot[pick], trans[pick]
             best_count = int(_inlier_counts(coeffs[pick : pick + 1], features, thr_sq, chunk, buffer)[0])
-            needed = required_iterations(best_count / k, cfg.confidence)
+            # Keeping runners-up, the search runs until a pose with half the best's inliers would
+            # have been drawn with the same confidence (8x the hypotheses of the plain rule).
+            needed = required_iterations(best_count / k * (0.5 if pool_size else 1.0), cfg.confidence)
     if best_count == 0:
         return TorchRansacResult(identity.R, identity.t, 0, done)
     # Undo the centring: dst = R (src - mu_src) + t_c + mu_dst.
     trans = best_trans + mu_dst - best_rot @ mu_src
-    return TorchRansacResult(best_rot, trans, best_count, done)
+    if not pool_size:
+        return TorchRansacResult(best_rot, trans, best_count, done, best_rot[None], trans[None])
+    pool_trans = pool_trans + mu_dst - (pool_rot @ mu_src.unsqueeze(-1)).squeeze(-1)
+    return TorchRansacResult(best_rot, trans, best_count, done, pool_rot, pool_trans)

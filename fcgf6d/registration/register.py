@@ -10,7 +10,7 @@ from .kabsch import kabsch
 from .ransac_open3d import ransac_open3d
 from .ransac_torch import ransac_torch
 
-__all__ = ["register", "refit_on_inliers"]
+__all__ = ["refit_on_inliers", "register", "register_hypotheses"]
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -79,23 +79,32 @@ def refit_on_inliers(
         iterations: refit rounds at most (0: only the inliers of the starting pose).
 
     Returns:
-        R (3, 3), t (3,), inlier mask (K,) bool of the returned pose.
+        R (3, 3), t (3,), inlier mask (K,) bool of the returned pose (among the
+        correspondences within 3 inlier distances of the starting pose).
     """
-    inlier = _residuals(src, dst, rot, trans) < inlier_distance_mm
+    residual = _residuals(src, dst, rot, trans)
+    # The rounds run on the correspondences within 3 inlier distances of the start: a refit moves
+    # the pose by far less, and with top-k matching K is ~10^4 while this band holds ~10^2-10^3.
+    band = np.flatnonzero(residual < 3.0 * inlier_distance_mm)
+    src_b, dst_b = src[band], dst[band]
+    inlier = residual[band] < inlier_distance_mm
     for _ in range(iterations):
         if inlier.sum() < 3:
             break
-        r_new, t_new = kabsch(torch.from_numpy(src[inlier])[None], torch.from_numpy(dst[inlier])[None])
+        r_new, t_new = kabsch(torch.from_numpy(src_b[inlier])[None], torch.from_numpy(dst_b[inlier])[None])
         r_new, t_new = r_new[0].numpy(), t_new[0].numpy()
         if not (np.isfinite(r_new).all() and np.isfinite(t_new).all()):
             break
-        inlier_new = _residuals(src, dst, r_new, t_new) < inlier_distance_mm
+        inlier_new = _residuals(src_b, dst_b, r_new, t_new) < inlier_distance_mm
         if inlier_new.sum() < max(3, inlier.sum() / 2):
             break
         converged = bool((inlier_new == inlier).all())
         rot, trans, inlier = r_new, t_new, inlier_new
         if converged:
             break
+    full = np.zeros(len(src), bool)
+    full[band[inlier]] = True
+    return rot, trans, full
     return rot, trans, inlier
 
 
@@ -128,12 +137,29 @@ def register(
         checks give ``ok=False`` with the identity pose; this never raises for such input, only
         for arrays of the wrong shape.
     """
+    found = register_hypotheses(src_points_mm, dst_points_mm, pairs, cfg.model_copy(update={"hypotheses": 1}))
+    return found[0]
+
+
+def register_hypotheses(
+    src_points_mm: ArrayLike,
+    dst_points_mm: ArrayLike,
+    pairs: ArrayLike,
+    cfg: RegistrationConfig,
+) -> list[Registration]:
+    """``register``, keeping up to ``cfg.hypotheses`` distinct refit poses for verification.
+
+    Same arguments as ``register``. Returns the ok poses, lowest RANSAC cost first, each refit
+    on its own inliers; two that move the corresponded object points by less than the inlier
+    distance count as one. Never empty: a failure is ``[failed_registration(...)]``. The Open3D
+    backend gives one pose.
+    """
     _as_points("src_points_mm", src_points_mm)
     _as_points("dst_points_mm", dst_points_mm)
     pairs_np = _as_pairs(pairs, src_points_mm.shape[0], dst_points_mm.shape[0])
     k = pairs_np.shape[0]
     if k < 3:
-        return failed_registration(cfg.backend)
+        return [failed_registration(cfg.backend)]
 
     # Refits and the reported residuals use float64 copies of the corresponded points.
     src64, dst64 = _gather64(src_points_mm, pairs_np[:, 0]), _gather64(dst_points_mm, pairs_np[:, 1])
@@ -146,17 +172,37 @@ def register(
         dst_k = torch.as_tensor(dst64, device=device, dtype=torch.float32)
         found = ransac_torch(src_k, dst_k, cfg)
         count, iterations = found.count, found.iterations
-        rot = found.R.detach().cpu().double().numpy()
-        trans = found.t.detach().cpu().double().numpy()
+        starts = [] if count == 0 else list(zip(found.candidates_R.detach().cpu().double().numpy(),
+                                                found.candidates_t.detach().cpu().double().numpy()))
     else:
-        transform, found, iterations = ransac_open3d(
+        transform, found_o3d, iterations = ransac_open3d(
             _as_numpy64(src_points_mm), _as_numpy64(dst_points_mm), pairs_np, cfg
         )
-        rot, trans = transform[:3, :3], transform[:3, 3]
-        count = int(found)
+        starts = [(transform[:3, :3], transform[:3, 3])]
+        count = int(found_o3d)
     if count == 0:
-        return failed_registration(cfg.backend, iterations)
+        return [failed_registration(cfg.backend, iterations)]
 
+    results: list[Registration] = []
+    for rot, trans in starts:
+        if len(results) == cfg.hypotheses:
+            break
+        reg = _refit(src64, dst64, rot, trans, cfg, iterations)
+        if reg.ok and not any(_same_pose(src64, reg, kept, cfg.inlier_distance_mm) for kept in results):
+            results.append(reg)
+    return results or [failed_registration(cfg.backend, iterations)]
+
+
+def _same_pose(points: np.ndarray, a: Registration, b: Registration, tol_mm: float) -> bool:
+    """Whether the two poses move every one of ``points`` (K, 3) to within ``tol_mm`` of each other."""
+    return bool(np.max(np.linalg.norm(points @ (a.R - b.R).T + (a.t - b.t), axis=1)) < tol_mm)
+
+
+def _refit(
+    src64: np.ndarray, dst64: np.ndarray, rot: np.ndarray, trans: np.ndarray, cfg: RegistrationConfig, iterations: int
+) -> Registration:
+    """Least-squares refit of one hypothesis and its statistics (ok=False when it degenerates)."""
+    k = src64.shape[0]
     rot, trans, inlier = refit_on_inliers(src64, dst64, rot, trans, cfg.inlier_distance_mm, cfg.refit_iterations)
     n_in = int(inlier.sum())
     if n_in < cfg.min_inliers or _spread_mm(src64[inlier]) < _MIN_SPREAD_MM:
