@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
-import torch
 
 from fcgf6d.estimator import Detection, PoseResult, PreparedScene, SceneFeatures
 from service.decode import EstimateInput, resolve_detections, resolve_objects

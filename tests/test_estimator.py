@@ -9,7 +9,6 @@ several instances, confidence and "not in view".
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -141,8 +141,9 @@ def test_split_is_deterministic_and_complete(tmp_path: Path) -> None:
     a = render_split(LMO, tmp_path / "a", scenes=2, seed=3, cfg=cfg, object_ids=[1, 5, 9], progress=False)
     assert a["frames"] == 4 and a["object_ids"] == [1, 5, 9]
     b = render_split(LMO, tmp_path / "b", scenes=2, seed=3, cfg=cfg, object_ids=[1, 5, 9], workers=2, progress=False)
-    assert tree_hash(tmp_path / "a") == tree_hash(tmp_path / "b")
+    assert tree_hash(tmp_path / "a") == tree_hash(tmp_path / "b") and b["frames"] == a["frames"]
     c = render_split(LMO, tmp_path / "c", scenes=1, seed=4, cfg=cfg, object_ids=[1, 5, 9], progress=False)
+    assert c["frames"] == 2
     assert tree_hash(tmp_path / "c")["000000/rgb/000000.png"] != tree_hash(tmp_path / "a")["000000/rgb/000000.png"]
     scene = tmp_path / "a" / "000001"
     gt = json.loads((scene / "scene_gt.json").read_text())

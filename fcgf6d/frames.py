@@ -1,0 +1,111 @@
+"""What the estimator takes and returns: frames, detections, prepared scenes and poses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+__all__ = [
+    "Detection",
+    "EstimateResult",
+    "Frame",
+    "PoseResult",
+    "PreparedScene",
+    "SceneCrop",
+    "SceneFeatures",
+    "points_in_boxes",
+]
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One RGB-D frame. rgb: (H, W, 3) uint8; depth: (H, W) uint16 in depth_scale mm; K: (3, 3)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    depth_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A detection prior: scene points outside bbox (x, y, w, h in pixels) are not used."""
+
+    object_id: int
+    bbox: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class PoseResult:
+    object_id: int
+    object_name: str
+    instance: int
+    R: np.ndarray  # (3, 3) float64, model -> camera
+    t: np.ndarray  # (3,) float64, mm
+    confidence: float
+    inliers: int
+    evidence: tuple[float, ...] = ()  # the confidence model's input features, for calibration
+
+
+@dataclass
+class PreparedScene:
+    """A frame after CPU preprocessing.
+
+    points_mm: (M, 3) float32, one point per occupied voxel of the sampled cloud.
+    colors: (M, 3) float32 in [0, 1].
+    pixels: (M, 2) int32 [row, col] of each point.
+    coords: (M, 3) int32 voxel coordinates.
+    depth_mm: (H, W) float32 depth used for refinement and confidence (hole-filled if enabled).
+    full_cloud_mm: (P, 3) float32 every depth pixel back-projected, made on first use by ICP.
+    """
+
+    points_mm: np.ndarray
+    colors: np.ndarray
+    pixels: np.ndarray
+    coords: np.ndarray
+    depth_mm: np.ndarray
+    K: np.ndarray
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    crops: list[SceneCrop] = field(default_factory=list)
+    full_cloud_mm: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class SceneCrop:
+    """The scene points around one detection, for checkpoints trained on object crops.
+
+    indices: (C,) int64 rows of the prepared scene inside the crop sphere (the network input).
+    in_box: (C,) bool, which of them lie inside the detection box (the points matched).
+    """
+
+    object_id: int
+    bbox: tuple[float, float, float, float]
+    indices: np.ndarray
+    in_box: np.ndarray
+
+
+@dataclass
+class SceneFeatures:
+    """Network features of a prepared frame: the whole scene, and each crop in `scene.crops` order."""
+
+    whole: torch.Tensor
+    crops: list[torch.Tensor] = field(default_factory=list)
+
+
+@dataclass
+class EstimateResult:
+    poses: list[PoseResult]
+    not_found: list[int]
+    timings_ms: dict[str, float]
+
+
+def points_in_boxes(pixels: np.ndarray, boxes: Sequence[tuple[float, float, float, float]]) -> np.ndarray:
+    """Boolean mask of `pixels` (N, 2) [row, col] inside any of the (x, y, w, h) boxes."""
+    rows, cols = pixels[:, 0], pixels[:, 1]
+    inside = np.zeros(len(pixels), bool)
+    for x, y, w, h in boxes:
+        inside |= (cols >= x) & (cols < x + w) & (rows >= y) & (rows < y + h)
+    return inside
