@@ -34,6 +34,7 @@ from fcgf6d.registration import (
     Registration,
     RegistrationConfig,
     confidence_features,
+    point_spacing_mm,
     refine_icp,
     register_hypotheses,
 )
@@ -244,6 +245,7 @@ class PoseEstimator:
         active = np.ones(len(scene.points_mm), bool)  # scene points no accepted pose explains yet
         obj_points = entry.points_mm.cpu().numpy().astype(np.float64)
         obj_normals = entry.normals.cpu().numpy().astype(np.float64)
+        spacing = point_spacing_mm(obj_points)  # once per object, not once per scored pose
         reg_cfg = RegistrationConfig(
             backend=self.cfg.registration_backend,
             inlier_distance_mm=self.cfg.inlier_voxels * voxel,
@@ -270,13 +272,13 @@ class PoseEstimator:
                     break
                 # Verification: of the candidate poses, the one the depth image supports best; with
                 # refine, ICP polishes the most confident few and the best of those wins.
-                scored = [self._score(scene, reg, reg.R, reg.t, obj_points, obj_normals, len(pairs)) for reg in candidates]
+                scored = [self._score(scene, reg, reg.R, reg.t, obj_points, obj_normals, spacing, len(pairs)) for reg in candidates]
                 if refine:
                     order = sorted(range(len(scored)), key=lambda i: -scored[i][0])[: self.cfg.refine_hypotheses]
                     start = time.perf_counter()
                     scored = [
                         self._score(scene, candidates[i], *self._refine(scene, obj_points, obj_normals, scored[i][1], scored[i][2]),
-                                    obj_points, obj_normals, len(pairs))
+                                    obj_points, obj_normals, spacing, len(pairs))
                         for i in order
                     ]
                     timings["refine"] += (time.perf_counter() - start) * 1e3
@@ -297,12 +299,12 @@ class PoseEstimator:
 
     def _score(
         self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray,
-        obj_points: np.ndarray, obj_normals: np.ndarray, n_pairs: int,
+        obj_points: np.ndarray, obj_normals: np.ndarray, spacing_mm: float, n_pairs: int,
     ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, int]:
         """(confidence, R, t, evidence features, inliers) of the pose (R, t) found by `reg`."""
         features = confidence_features(
             reg, obj_points, obj_normals, R, t, scene.depth_mm, scene.K,
-            tol_mm=self.cfg.inlier_voxels * self.bundle.preprocess.voxel_mm, n_pairs=n_pairs,
+            tol_mm=self.cfg.inlier_voxels * self.bundle.preprocess.voxel_mm, n_pairs=n_pairs, spacing_mm=spacing_mm,
         )
         return float(self.confidence_model(features)), R, t, features, reg.inlier_count
 

@@ -16,6 +16,7 @@ from fcgf6d.registration import (
     RegistrationConfig,
     confidence_features,
     kabsch,
+    point_spacing_mm,
     refine_icp,
     refit_on_inliers,
     register,
@@ -311,6 +312,10 @@ def test_visible_surface_agreement_high_for_true_pose(ape_points, pose, rendered
     agree, violation, n_visible = visible_surface_agreement(src, normals, R, t, rendered, K_LMO, tol_mm=4.0)
     assert agree > 0.95 and violation < 0.03
     assert 300 < n_visible < len(src)  # about the camera-facing half
+    # The model's point spacing, computed once by a caller, gives the same answer.
+    spacing = point_spacing_mm(src)
+    assert 0.5 < spacing < 5.0
+    assert visible_surface_agreement(src, normals, R, t, rendered, K_LMO, 4.0, spacing) == (agree, violation, n_visible)
     agree_no_normals, _, _ = visible_surface_agreement(src, None, R, t, rendered, K_LMO, tol_mm=4.0)
     assert agree_no_normals > 0.85  # the model z-buffer alone removes most hidden points
 

@@ -15,6 +15,7 @@ from .evidence import (
     PoseEvidence,
     confidence_features,
     features_from_evidence,
+    point_spacing_mm,
     pose_evidence,
     visible_surface_agreement,
 )
@@ -33,6 +34,7 @@ __all__ = [
     "failed_registration",
     "features_from_evidence",
     "kabsch",
+    "point_spacing_mm",
     "pose_evidence",
     "refine_icp",
     "refit_on_inliers",

@@ -33,6 +33,7 @@ __all__ = [
     "PoseEvidence",
     "confidence_features",
     "features_from_evidence",
+    "point_spacing_mm",
     "pose_evidence",
     "visible_surface_agreement",
 ]
@@ -47,12 +48,19 @@ FEATURE_NAMES: tuple[str, ...] = (
 )
 
 
-def _splat_size(points: np.ndarray, K: np.ndarray, depth_mm: float) -> int:
-    """Odd pixel width (3 to 15) covering the gap between neighbouring model points at a depth."""
+def point_spacing_mm(points: np.ndarray) -> float:
+    """Median distance from each of `points` (N, 3) to its nearest neighbour (0 for N < 2)."""
     if len(points) < 2:
-        return 3
+        return 0.0
     spacing, _ = cKDTree(points).query(points, k=2)
-    spacing_px = float(np.median(spacing[:, 1])) * max(K[0, 0], K[1, 1]) / depth_mm
+    return float(np.median(spacing[:, 1]))
+
+
+def _splat_size(spacing_mm: float, K: np.ndarray, depth_mm: float) -> int:
+    """Odd pixel width (3 to 15) covering the gap between neighbouring model points at a depth."""
+    if spacing_mm <= 0:
+        return 3
+    spacing_px = spacing_mm * max(K[0, 0], K[1, 1]) / depth_mm
     # Random samples leave holes wider than their median neighbour distance: a splat radius a
     # little above it closes them (checked on LM-O models at 2,048 to 8,192 points).
     return int(np.clip(2 * np.ceil(1.2 * spacing_px) + 1, 3, 15))
@@ -66,6 +74,7 @@ def visible_surface_agreement(
     depth_mm: np.ndarray,
     K: np.ndarray,
     tol_mm: float,
+    spacing_mm: float | None = None,
 ) -> tuple[float, float, int]:
     """How well the posed model agrees with the measured depth image.
 
@@ -82,6 +91,8 @@ def visible_surface_agreement(
         depth_mm: (H, W) measured depth (z), mm; 0 = no measurement.
         K: (3, 3) camera intrinsics.
         tol_mm: depth tolerance of agreement, mm.
+        spacing_mm: `point_spacing_mm(points_mm)`, when the caller has it (a KD-tree per call
+            otherwise: most of the cost for 2,048 points).
 
     Returns:
         agree_ratio: share of visible points with ``|z - depth| <= tol_mm``.
@@ -125,7 +136,8 @@ def visible_surface_agreement(
     r0, c0 = row.min(), col.min()
     zbuf = np.full((row.max() - r0 + 1, col.max() - c0 + 1), np.inf)
     np.minimum.at(zbuf, (row - r0, col - c0), z)
-    zbuf = minimum_filter(zbuf, size=_splat_size(points, K, float(np.median(z))), mode="constant", cval=np.inf)
+    spacing = point_spacing_mm(points) if spacing_mm is None else spacing_mm
+    zbuf = minimum_filter(zbuf, size=_splat_size(spacing, K, float(np.median(z))), mode="constant", cval=np.inf)
     unhidden = z <= zbuf[row - r0, col - c0] + tol_mm
     measured = depth[row, col].astype(np.float64)
     visible = unhidden & (measured > 0)
@@ -159,6 +171,7 @@ def pose_evidence(
     depth_mm: np.ndarray,
     K: np.ndarray,
     tol_mm: float,
+    spacing_mm: float | None = None,
 ) -> PoseEvidence:
     """Registration statistics plus the visible-surface agreement of the final pose.
 
@@ -167,8 +180,9 @@ def pose_evidence(
         points_mm, normals: (N, 3) model points (mm) and normals (or None).
         R, t: final pose (after ICP, if any).
         depth_mm: (H, W) measured depth, mm; K: (3, 3) intrinsics; tol_mm: depth tolerance.
+        spacing_mm: the model points' `point_spacing_mm`, if known.
     """
-    agree, violation, n_visible = visible_surface_agreement(points_mm, normals, R, t, depth_mm, K, tol_mm)
+    agree, violation, n_visible = visible_surface_agreement(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
     return PoseEvidence(
         inlier_count=registration.inlier_count,
         inlier_ratio=registration.inlier_ratio,
@@ -206,6 +220,7 @@ def confidence_features(
     K: np.ndarray,
     tol_mm: float,
     n_pairs: int | None = None,
+    spacing_mm: float | None = None,
 ) -> np.ndarray:
     """``FEATURE_NAMES``-ordered float64 vector (6,) of one pose: ``pose_evidence`` + features.
 
@@ -218,8 +233,9 @@ def confidence_features(
             ``rmse_rel``.
         n_pairs: correspondences the registration was given, when the inlier ratio should be
             taken over another count than ``register`` saw (e.g. pairs filtered before it).
+        spacing_mm: the model points' `point_spacing_mm`, if known (saves a KD-tree per pose).
     """
-    evidence = pose_evidence(registration, points_mm, normals, R, t, depth_mm, K, tol_mm)
+    evidence = pose_evidence(registration, points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
     if n_pairs is not None:
         if n_pairs < registration.inlier_count:
             raise ValueError(f"n_pairs={n_pairs} is below the inlier count {registration.inlier_count}")
