@@ -1,6 +1,7 @@
 """Accuracy on a held-out BOP split: the learned estimator against the FPFH + RANSAC + ICP baseline.
 
     python bench/accuracy.py --split data/synth_lmo_test --model lmo@latest [--prior gt] [--json out.json]
+        [--estimator '{"hypotheses": 1}'] [--skip-baseline]
 
 Both methods see the same frames, the same sampled scene points (the estimator's own
 preprocessing) and the same model points; the table gives ADD(S)-0.1d, ADD-S AUC, RRE, RTE per
@@ -20,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fcgf6d.estimator import Frame, PoseEstimator, points_in_boxes  # noqa: E402
+from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator, points_in_boxes  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
 from training.baseline_fpfh import fpfh_pose  # noqa: E402
@@ -61,13 +62,18 @@ def main() -> int:
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--skip-baseline", action="store_true")
+    parser.add_argument("--estimator", default=None,
+                        help='estimator settings over the checkpoint\'s tuned ones, JSON, e.g. \'{"hypotheses": 1}\'')
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     store = ModelStore(args.store or default_root())
     bundle = load_bundle_from_store(store, args.model, "cpu")
-    params = {"model": f"{bundle.name}@{bundle.version}", "split": Path(args.split).name, "prior": args.prior, "threads": args.threads}
-    reports = {"fcgf6d": evaluate_bundle(bundle, args.split, None, prior=args.prior, max_frames=args.max_frames)}
+    overrides = json.loads(args.estimator) if args.estimator else {}
+    params = {"model": f"{bundle.name}@{bundle.version}", "split": Path(args.split).name, "prior": args.prior,
+              "threads": args.threads, "estimator": {**(bundle.manifest.get("estimator") or {}), **overrides}}
+    cfg = EstimatorConfig(**overrides) if overrides else None
+    reports = {"fcgf6d": evaluate_bundle(bundle, args.split, cfg, prior=args.prior, max_frames=args.max_frames)}
     if not args.skip_baseline:
         reports["fpfh_ransac_icp"] = evaluate_fpfh(bundle, args.split, args.prior, args.max_frames)
     records = []
