@@ -25,6 +25,7 @@ from fcgf6d.registration import (
     visible_surface_agreement,
 )
 from fcgf6d.registration.ransac_torch import (
+    _distinct,
     _hypothesis_coefficients,
     _inlier_counts,
     _residual_features,
@@ -170,6 +171,27 @@ def test_hypotheses_keep_a_runner_up_that_the_depth_image_prefers(ape_points, po
     assert conf[true_hits[0]] == max(conf) > conf[0] + 0.2, conf
     # Open3D gives its single pose.
     assert len(register_hypotheses(src, dst, pairs, cfg.model_copy(update={"backend": "open3d"}))) == 1
+
+
+def test_pool_suppression_keeps_the_cheapest_of_each_pose() -> None:
+    """Three poses, each drawn several times with mm-sized scatter: one member per pose survives,
+    the cheapest of its copies, in cost order; the limit caps the pool."""
+    rng = np.random.default_rng(0)
+    centres = [(Rotation.from_euler("z", a, degrees=True).as_matrix(), np.array([a, 0.0, 0.0])) for a in (0.0, 40.0, 90.0)]
+    rot, trans, costs = [], [], []
+    for pose_index, (R, t) in enumerate(centres):
+        for copy in range(5):
+            jitter = Rotation.from_rotvec(rng.normal(0, 0.002, 3)).as_matrix()
+            rot.append(jitter @ R)
+            trans.append(t + rng.normal(0, 0.3, 3))
+            costs.append(10.0 * (pose_index + 1) + copy)  # pose 0 cheapest; copy 0 cheapest of each
+    rot_t, trans_t = torch.tensor(np.array(rot)), torch.tensor(np.array(trans))
+    cost_t = torch.tensor(costs, dtype=torch.float64)
+    kept = _distinct(cost_t, rot_t, trans_t, radius=30.0, min_shift=8.0, limit=10)
+    assert kept.tolist() == [0, 5, 10]
+    assert _distinct(cost_t, rot_t, trans_t, radius=30.0, min_shift=8.0, limit=2).tolist() == [0, 5]
+    # No suppression radius: every hypothesis is distinct, in cost order.
+    assert _distinct(cost_t, rot_t, trans_t, radius=30.0, min_shift=0.0, limit=100).tolist() == sorted(range(15), key=costs.__getitem__)
 
 
 def test_torch_backend_is_deterministic_and_takes_tensors(ape_points, pose) -> None:
