@@ -98,6 +98,11 @@ class ObjectModel:
 
 # ----------------------------------------------------------------------------------------------
 # PLY
+#
+# Our own reader, not plyfile: on the 8 LM-O meshes plyfile 1.1.5 gave the same arrays but took
+# 0.9-2.6 s per mesh against 0.04-0.3 s here (vectorised fixed-length face lists), and the
+# catalogue is loaded at every service start and in most tests. Open3D's reader drops the
+# per-vertex texture_u / texture_v the HOPE models use.
 
 
 def _parse_header(raw: bytes, path: Path) -> tuple[str, list[dict[str, Any]], list[str], int]:
