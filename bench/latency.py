@@ -106,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per frame (after one warm-up)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--ransac-iterations", type=int, default=None)
+    parser.add_argument("--hypotheses", type=int, default=None, help="verified RANSAC poses (default: the checkpoint's)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.threads:
@@ -122,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
                 store.resolve(ref)
             except ModelStoreError as exc:
                 parser.error(f"{exc}; pass --model-store / --model, or --random-weights ARCH to bench random weights")
-        cfg = EstimatorConfig(**({"ransac_iterations": args.ransac_iterations} if args.ransac_iterations else {}))
+        overrides = {"ransac_iterations": args.ransac_iterations, "hypotheses": args.hypotheses}
+        cfg = EstimatorConfig(**{k: v for k, v in overrides.items() if v is not None})
         frames = render_frames(args.models_dir, args.frames, seed=11, size=(width, height))
         rows, records = [], []
         for device in devices:
