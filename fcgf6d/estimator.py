@@ -69,7 +69,10 @@ class EstimatorConfig(BaseModel):
     # > 1: RANSAC keeps this many distinct poses and the one of highest confidence (visible-surface
     # agreement with the depth, inliers, residuals) wins; 1 = the pose with most inliers (paper).
     hypotheses: int = Field(1, ge=1, le=64)
-    refine_hypotheses: int = Field(2, ge=1, description="with refine: ICP on this many most confident candidates")
+    # With refine: ICP on this many of the most confident candidates, then the best refined one
+    # wins. All of them by default: on the held-out split ICP on all 8 gave 0.39 ADD(S)-0.1d
+    # against 0.37 unrefined at 3x the time, while ICP on the top 1-4 gained nothing.
+    refine_hypotheses: int = Field(64, ge=1, le=64)
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
     seed: int = 0
