@@ -70,9 +70,9 @@ def main() -> int:
     store = ModelStore(args.store or default_root())
     bundle = load_bundle_from_store(store, args.model, "cpu")
     overrides = json.loads(args.estimator) if args.estimator else {}
-    params = {"model": f"{bundle.name}@{bundle.version}", "split": Path(args.split).name, "prior": args.prior,
-              "threads": args.threads, "estimator": {**(bundle.manifest.get("estimator") or {}), **overrides}}
     cfg = EstimatorConfig(**overrides) if overrides else None
+    params = {"model": f"{bundle.name}@{bundle.version}", "split": Path(args.split).name, "prior": args.prior,
+              "threads": args.threads, "estimator": PoseEstimator(bundle, cfg).cfg.model_dump()}
     reports = {"fcgf6d": evaluate_bundle(bundle, args.split, cfg, prior=args.prior, max_frames=args.max_frames)}
     if not args.skip_baseline:
         reports["fpfh_ransac_icp"] = evaluate_fpfh(bundle, args.split, args.prior, args.max_frames)

@@ -9,7 +9,6 @@ several instances, confidence and "not in view".
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch

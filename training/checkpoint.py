@@ -24,9 +24,9 @@ from fcgf6d.nets import FeaturePair
 from training.config import TrainConfig, config_dict
 
 __all__ = [
-    "init_weights",
     "latest_checkpoint",
     "load_checkpoint",
+    "load_networks",
     "load_run",
     "optimizer_state_to_tensors",
     "save_checkpoint",
@@ -137,19 +137,23 @@ def load_checkpoint(
     return state
 
 
-def init_weights(model: FeaturePair, folder: str | Path, device: torch.device) -> None:
-    """Warm start: load `scene_net.safetensors` / `object_net.safetensors` from `folder` (a run
-    folder or a store version) into `model`, strictly (a different architecture is an error)."""
+def load_networks(model: FeaturePair, folder: str | Path, device: str | torch.device) -> None:
+    """Load `object_net.safetensors` (and `scene_net.safetensors` unless the weights are shared)
+    from `folder` (a run folder or a store version) into `model`, strictly.
+
+    Raises FileNotFoundError for a missing file and ValueError, naming the file and the keys,
+    when the weights do not fit the model's architecture.
+    """
     folder = Path(folder)
     names = ["object_net"] if model.shared else ["object_net", "scene_net"]
     for name in names:
         path = folder / f"{name}.safetensors"
         if not path.is_file():
-            raise FileNotFoundError(f"model.init_from: {path} does not exist")
+            raise FileNotFoundError(f"{path} does not exist")
         try:
             getattr(model, name).load_state_dict(load_file(str(path), device=str(device)))
         except RuntimeError as exc:  # missing / unexpected keys or shape mismatches
-            raise ValueError(f"model.init_from: {path} does not fit model.net: {exc}") from exc
+            raise ValueError(f"{path} does not fit model.net: {exc}") from exc
 
 
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> tuple[TrainConfig, FeaturePair]:
@@ -157,7 +161,5 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> tuple[T
     run_dir = Path(run_dir)
     cfg = TrainConfig.model_validate(json.loads((run_dir / "config.json").read_text()))
     model = FeaturePair(cfg.model.net, cfg.model.shared_weights)
-    model.object_net.load_state_dict(load_file(str(run_dir / "object_net.safetensors"), device=str(device)))
-    if not cfg.model.shared_weights:
-        model.scene_net.load_state_dict(load_file(str(run_dir / "scene_net.safetensors"), device=str(device)))
+    load_networks(model, run_dir, device)
     return cfg, model.to(device).eval()

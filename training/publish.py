@@ -195,19 +195,12 @@ def publish_run(
     **kwargs: Any,
 ) -> int:
     """Publish the networks of a training run folder (`python -m training.train --run-dir`)."""
-    from safetensors.torch import load_file
-
-    from fcgf6d.nets import build_unet
     from fcgf6d.objects import LMO_NAMES, load_catalogue
-    from training.config import TrainConfig
+    from training.checkpoint import load_run
 
     run = Path(run_dir)
-    cfg = TrainConfig.model_validate(json.loads((run / "config.json").read_text()))
-    scene_net, object_net = build_unet(cfg.model.net), build_unet(cfg.model.net)
-    scene_net.load_state_dict(load_file(str(run / "scene_net.safetensors")))
-    object_net.load_state_dict(load_file(str(run / "object_net.safetensors")))
-    scene_net.eval()
-    object_net.eval()
+    cfg, model = load_run(run)
+    scene_net, object_net = model.scene_net, model.object_net
     d = cfg.data
     preprocess = PreprocessConfig(
         voxel_mm=d.voxel_mm, scene_points=d.scene_points, object_points=d.object_points, use_rgb=d.use_rgb,

@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader
 from fcgf6d.features import make_sparse_batch
 from fcgf6d.nets import FeaturePair
 from fcgf6d.sparse import BatchNorm, SparseTensor
-from training.checkpoint import init_weights, latest_checkpoint, load_checkpoint, save_checkpoint, write_run_files
+from training.checkpoint import latest_checkpoint, load_checkpoint, load_networks, save_checkpoint, write_run_files
 from training.config import OptimConfig, TrainConfig
 from training.data import DrawKey, InfiniteDrawSampler, PairDataset, PairSample
 from training.loss import LossPair, compute_loss
@@ -226,8 +226,11 @@ def run_training(
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     model = FeaturePair(cfg.model.net, cfg.model.shared_weights)
     checkpoint = latest_checkpoint(run_dir) if resume else None
-    if cfg.model.init_from is not None and checkpoint is None:
-        init_weights(model, cfg.model.init_from, torch.device("cpu"))  # same weights on every rank
+    if cfg.model.init_from is not None and checkpoint is None:  # warm start, same weights on every rank
+        try:
+            load_networks(model, cfg.model.init_from, "cpu")
+        except (FileNotFoundError, ValueError) as exc:
+            raise type(exc)(f"model.init_from: {exc}") from exc
     if ctx.world_size > 1 and ctx.device.type == "cuda":
         model = convert_sync_batchnorm(model)
     model.to(ctx.device)

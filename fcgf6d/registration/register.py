@@ -105,7 +105,6 @@ def refit_on_inliers(
     full = np.zeros(len(src), bool)
     full[band[inlier]] = True
     return rot, trans, full
-    return rot, trans, inlier
 
 
 def _spread_mm(points: np.ndarray) -> float:
