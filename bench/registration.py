@@ -2,12 +2,14 @@
 
     python bench/registration.py [--objects 1 5 6] [--inlier-ratios 0.05 0.1 0.3]
         [--iterations 1000 10000 50000] [--trials 3] [--threads 2] [--json out.json]
+        [--sampling uniform compatible]
 
 For each LM-O object: 4,096 sampled model points, a random pose, a scene made of the
 camera-facing half of the posed points (+ Gaussian noise) and uniform clutter around the object,
 and K correspondences of which a chosen share are correct (the rest pair random model points
 with random scene points). Both backends get the same clouds, pairs, thresholds and iteration
-budget; the table gives the ADD(S)-0.1d success rate and the median over problems of the time of
+budget (``--sampling compatible`` adds torch runs that draw distance-compatible triples,
+``fcgf6d.registration.sampling``); the table gives the ADD(S)-0.1d success rate and the median over problems of the time of
 ``register`` (the fastest of ``--repeats`` runs, since the CPU may be shared), on the CPU
 (``--threads`` threads for torch and Open3D's OpenMP) and on CUDA if present.
 """
@@ -29,6 +31,8 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--inlier-ratios", type=float, nargs="+", default=[0.05, 0.1, 0.3])
     parser.add_argument("--iterations", type=int, nargs="+", default=[1000, 10000, 50000])
     parser.add_argument("--backends", nargs="+", default=["open3d", "torch"], choices=["open3d", "torch"])
+    parser.add_argument("--sampling", nargs="+", default=["uniform"], choices=["uniform", "compatible"],
+                        help="torch triple sampling (Open3D always draws uniformly)")
     parser.add_argument("--devices", nargs="+", default=None, help="torch devices (default: cpu, and cuda if present)")
     parser.add_argument("--trials", type=int, default=3, help="random poses per object")
     parser.add_argument("--pairs", type=int, default=1000, help="correspondences per problem")
@@ -121,6 +125,7 @@ def speedups(rows: list[dict]) -> list[dict]:
             continue
         out.append({
             "inlier ratio": row["inlier ratio"], "iterations": row["iterations"], "device": row["device"],
+            "sampling": row["sampling"],
             "speed-up vs open3d": ref["median ms"] / max(row["median ms"], 1e-9),
             "success torch": row["success"], "success open3d": ref["success"],
         })
@@ -137,27 +142,28 @@ def run(args: argparse.Namespace) -> list[dict]:
                 for obj in objects for _ in range(args.trials)]
         for ratio in args.inlier_ratios
     }
-    runs = [("open3d", "cpu")] if "open3d" in args.backends else []
-    runs += [("torch", d) for d in devices] if "torch" in args.backends else []
+    runs = [("open3d", "cpu", "uniform")] if "open3d" in args.backends else []
+    runs += [("torch", d, s) for d in devices for s in args.sampling] if "torch" in args.backends else []
     # Warm-up: first calls pay for lazy initialisation (CUDA context, OpenMP pool).
     warm = problems[args.inlier_ratios[0]][0][1]
-    for backend, device in runs:
-        register(warm["points"], warm["scene"], warm["pairs"], RegistrationConfig(backend=backend, device=device))
+    for backend, device, sampling in runs:
+        register(warm["points"], warm["scene"], warm["pairs"],
+                 RegistrationConfig(backend=backend, device=device, sampling=sampling))
 
     records, rows = [], []
     for ratio in args.inlier_ratios:
         for iterations in args.iterations:
-            for backend, device in runs:
+            for backend, device, sampling in runs:
                 cfg = RegistrationConfig(backend=backend, device=device, max_iterations=iterations,
-                                         inlier_distance_mm=args.inlier_distance_mm, seed=args.seed)
+                                         inlier_distance_mm=args.inlier_distance_mm, seed=args.seed, sampling=sampling)
                 result = measure(problems[ratio], cfg, args.repeats)
                 params = {"backend": backend, "device": device, "iterations": iterations, "inlier_ratio": ratio,
-                          "threads": args.threads}
+                          "threads": args.threads, "sampling": sampling}
                 for metric, key in (("success_rate", "success"), ("time_ms_median", "median ms")):
                     records.append({"bench": "registration", "params": params, "metric": metric, "value": result[key]})
                 rows.append({"inlier ratio": ratio, "iterations": iterations, "backend": backend, "device": device,
-                             **result})
-                print(f"ratio {ratio:.2f} iters {iterations:>6} {backend:>6}/{device:<4} "
+                             "sampling": sampling, **result})
+                print(f"ratio {ratio:.2f} iters {iterations:>6} {backend:>6}/{device:<4} {sampling:>10} "
                       f"success {result['success']:.2f} median {result['median ms']:8.1f} ms", flush=True)
     print()
     print(format_table(rows, fmt="markdown"))

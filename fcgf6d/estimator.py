@@ -8,7 +8,7 @@ The types they pass around live in `fcgf6d.frames` (re-exported here).
 from __future__ import annotations
 
 import time
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 import torch
@@ -73,6 +73,10 @@ class EstimatorConfig(BaseModel):
     # wins. All of them by default: on the held-out split ICP on all 8 gave 0.39 ADD(S)-0.1d
     # against 0.37 unrefined at 3x the time, while ICP on the top 1-4 gained nothing.
     refine_hypotheses: int = Field(64, ge=1, le=64)
+    # "compatible": RANSAC draws distance-compatible triples (fcgf6d.registration.sampling);
+    # with top-8 matching in crops it lifted ADD(S)-0.1d on the calibration split from 0.37 to
+    # ~0.49 (lmo@2, GT boxes, mean of seeds).
+    sampling: Literal["uniform", "compatible"] = "uniform"
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
     seed: int = 0
@@ -255,6 +259,7 @@ class PoseEstimator:
             max_iterations=self.cfg.ransac_iterations,
             seed=self.cfg.seed,
             hypotheses=self.cfg.hypotheses,
+            sampling=self.cfg.sampling,
             # The batched torch RANSAC runs where the network runs (the GPU when there is one).
             device=self.bundle.device.type if self.cfg.registration_backend == "torch" else None,
         )

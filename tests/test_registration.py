@@ -32,6 +32,7 @@ from fcgf6d.registration.ransac_torch import (
     _truncated_costs,
     ransac_torch,
 )
+from fcgf6d.registration.sampling import compatible_triples
 from paths import LMO_MODELS
 
 K_LMO = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -447,3 +448,54 @@ def test_roc_auc_hand_cases() -> None:
     assert roc_auc(np.array([3.0, 2.0, 1.0]), np.array([0, 1, 1])) == 0.0
     with pytest.raises(ValueError, match="both"):
         roc_auc(np.array([1.0, 2.0]), np.array([1, 1]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Compatibility-guided sampling
+
+
+def test_compatible_triples_are_pairwise_compatible(ape_points, pose) -> None:
+    src, _ = ape_points
+    R, t = pose
+    dst, pairs, _ = _correspondences(src, R, t, 1500, 0.1, 0.5, seed=11)
+    s = torch.as_tensor(src[pairs[:, 0]], dtype=torch.float32)
+    d = torch.as_tensor(dst[pairs[:, 1]], dtype=torch.float32)
+    triples = compatible_triples(s, d, 4000, 6.0, 8.0, torch.Generator().manual_seed(0))
+    assert triples.ndim == 2 and triples.shape[1] == 3 and 0 < len(triples) <= 4000
+    for a, b in [(0, 1), (1, 2), (0, 2)]:
+        len_s = (s[triples[:, a]] - s[triples[:, b]]).norm(dim=1)
+        len_d = (d[triples[:, a]] - d[triples[:, b]]).norm(dim=1)
+        assert float((len_s - len_d).abs().max()) <= 6.0 + 1e-3
+        assert float(len_s.min()) >= 8.0 - 1e-3 and float(len_d.min()) >= 8.0 - 1e-3
+    again = compatible_triples(s, d, 4000, 6.0, 8.0, torch.Generator().manual_seed(0))
+    assert torch.equal(triples, again)
+    with pytest.raises(ValueError, match=r"\(K, 3\)"):
+        compatible_triples(s[:, :2], d, 10, 6.0, 8.0, torch.Generator())
+
+
+def test_compatible_sampling_draws_far_more_all_correct_triples(ape_points, pose) -> None:
+    """At 3 % correct pairs a uniform triple is all-correct with p = 2.7e-5; guided draws must do
+    far better, which is what makes RANSAC work at the inlier ratios of weak features."""
+    src, _ = ape_points
+    R, t = pose
+    dst, pairs, true_inliers = _correspondences(src, R, t, 2000, 0.03, 0.5, seed=12)
+    s = torch.as_tensor(src[pairs[:, 0]], dtype=torch.float32)
+    d = torch.as_tensor(dst[pairs[:, 1]], dtype=torch.float32)
+    triples = compatible_triples(s, d, 20000, 8.0, 8.0, torch.Generator().manual_seed(1))
+    share = float((triples < len(true_inliers)).all(1).float().mean())
+    assert share > 10 * 0.03**3  # measured 18x
+
+
+def test_compatible_sampling_recovers_pose_uniform_misses(ape_points, pose) -> None:
+    src, _ = ape_points
+    R, t = pose
+    dst, pairs, _ = _correspondences(src, R, t, 2000, 0.03, 0.5, seed=12)
+    for seed in range(3):
+        cfg = RegistrationConfig(max_iterations=3000, inlier_distance_mm=4.0, seed=seed)
+        guided = register(src, dst, pairs, cfg.model_copy(update={"sampling": "compatible"}))
+        assert guided.ok and _rotation_deg(guided.R, R) < 1.0 and np.linalg.norm(guided.t - t) < 1.0
+        assert guided.inlier_count >= 55
+    # The same budget drawn uniformly holds ~0.08 all-correct triples: it finds some pose that
+    # is not the right one.
+    uniform = register(src, dst, pairs, RegistrationConfig(max_iterations=3000, inlier_distance_mm=4.0, seed=0))
+    assert not (uniform.ok and _rotation_deg(uniform.R, R) < 1.0)

@@ -15,7 +15,8 @@ class RegistrationConfig(BaseModel):
     """How ``register`` runs RANSAC over feature correspondences.
 
     Both backends sample ``max_iterations`` 3-point hypotheses at most, reject those whose edge
-    lengths disagree (``edge_length_ratio``) or whose own points do not land within
+    lengths disagree (``edge_length_ratio``; compatible triples of the torch backend pass an
+    absolute check instead, see ``sampling``) or whose own points do not land within
     ``inlier_distance_mm``, score the rest, and stop early once ``confidence`` is reached
     (Open3D's rule: ``log(1 - confidence) / log(1 - w^3)`` hypotheses for the best
     correspondence inlier ratio w so far). The torch backend scores a hypothesis by its
@@ -40,6 +41,15 @@ class RegistrationConfig(BaseModel):
         "(torch backend; Open3D gives its one)",
     )
     # Torch backend only.
+    sampling: Literal["uniform", "compatible"] = Field(
+        "uniform",
+        description="how triples are drawn: uniformly (the paper, Open3D), or each point among the "
+        "correspondences whose distances to the others agree between source and destination "
+        "(fcgf6d.registration.sampling; for inlier ratios of a few per cent)",
+    )
+    compatibility_mm: float | None = Field(
+        None, gt=0, description="largest pairwise-distance change of a compatible pair; None: 2 x inlier distance"
+    )
     device: str | None = Field(None, description="None: the device of the point tensors (CPU for numpy)")
     batch_size: int | None = Field(
         None,

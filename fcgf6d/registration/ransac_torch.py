@@ -2,10 +2,13 @@
 
 One batch of B hypotheses costs a handful of tensor operations:
 
-1. sample (B, 3) correspondence indices with a seeded ``torch.Generator``;
-2. reject triples whose three edge lengths differ between source and destination by more than
-   the ratio (Open3D's ``CorrespondenceCheckerBasedOnEdgeLength``) before any fitting: with few
-   inliers almost every triple fails here, so the rest of the batch is small;
+1. sample (B, 3) correspondence indices with a seeded ``torch.Generator``: uniformly, or with
+   ``cfg.sampling == "compatible"`` each point among the correspondences whose distances to the
+   others agree between source and destination (``fcgf6d.registration.sampling``);
+2. reject uniform triples whose three edge lengths differ between source and destination by
+   more than the ratio (Open3D's ``CorrespondenceCheckerBasedOnEdgeLength``) before any fitting:
+   with few inliers almost every triple fails here, so the rest of the batch is small
+   (compatible triples passed an absolute version of this test while being drawn);
 3. batched Kabsch (SVD of (B', 3, 3)) on the survivors, then reject those whose own three points
    do not land within the inlier distance (Open3D's ``CorrespondenceCheckerBasedOnDistance``);
 4. score all survivors over all K correspondences with one matrix product. The squared residual
@@ -32,10 +35,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .config import RegistrationConfig
 from .kabsch import kabsch
+from .sampling import compatible_triples
 
 __all__ = ["TorchRansacResult", "ransac_torch", "required_iterations"]
 
@@ -47,6 +52,9 @@ _MAX_BATCH_CUDA = 65_536
 # to gain from a second thread, and on a busy machine each parallel region can wait a scheduler
 # tick for its worker (measured: 3 ms -> 58 ms per search at 2 threads on 2 busy cores).
 _CPU_SERIAL_ELEMENTS = 32_768
+_MIN_CPU_ROWS = 16
+# The pool's non-maximum suppression looks at this many of the cheapest new hypotheses per batch.
+_POOL_CANDIDATES = 256
 
 
 @dataclass(frozen=True)
@@ -130,20 +138,21 @@ def _distinct(
     more than ``min_shift`` (mm, bounded by ``||dR||_F * radius + ||dt||``) from every cheaper one
     kept: greedy non-maximum suppression, so that copies of one pose do not fill the pool.
 
-    costs: (P,); rot: (P, 3, 3); trans: (P, 3). One vector pass over P per kept hypothesis.
+    costs: (P,); rot: (P, 3, 3); trans: (P, 3). The (P, P) bound is one tensor operation; the
+    greedy walk over it runs in numpy (a loop of small torch ops cost ~6 ms per call).
     """
     order = torch.argsort(costs)
     flat, trans = rot[order].flatten(1), trans[order]
-    alive = torch.ones(len(order), dtype=torch.bool, device=costs.device)
+    far = ((torch.cdist(flat, flat) * radius + torch.cdist(trans, trans)) > min_shift).cpu().numpy()
+    alive = np.ones(len(order), dtype=bool)
     kept: list[int] = []
     while len(kept) < limit:
-        rest = alive.nonzero()
-        if rest.numel() == 0:
+        rest = np.flatnonzero(alive)
+        if rest.size == 0:
             break
-        i = int(rest[0, 0])
+        i = int(rest[0])
         kept.append(i)
-        shift = (flat - flat[i]).norm(dim=1) * radius + (trans - trans[i]).norm(dim=1)
-        alive &= shift > min_shift
+        alive &= far[i]
     return order[torch.as_tensor(kept, dtype=torch.long, device=costs.device)]
 
 
@@ -177,10 +186,14 @@ def ransac_torch(
     thr = cfg.inlier_distance_mm
     thr_sq = thr * thr
     ratio_sq = cfg.edge_length_ratio**2
+    # Two correct correspondences, each within thr of the truth, change their distance by < 2 thr.
+    tolerance = cfg.compatibility_mm if cfg.compatibility_mm is not None else 2.0 * thr
     max_batch = cfg.batch_size or (_MAX_BATCH_CUDA if device.type == "cuda" else _MAX_BATCH_CPU)
     chunk = max(1, min(max_batch, int(cfg.budget_mb * 2**20) // (k * src.element_size())))
     if device.type == "cpu":
-        chunk = max(1, min(chunk, _CPU_SERIAL_ELEMENTS // k))
+        # At least 16 rows: with K ~ 9,000 (top-8 matching) the serial bound gives 3-row products
+        # whose call overhead doubles the scoring time (65 vs 26 ms per 2,048 hypotheses).
+        chunk = max(1, min(chunk, max(_MIN_CPU_ROWS, _CPU_SERIAL_ELEMENTS // k)))
     buffer = torch.empty(chunk * k, dtype=dtype, device=device)
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
 
@@ -202,20 +215,29 @@ def ransac_torch(
         # Batches grow so that easy problems stop after a few hundred hypotheses and hard ones
         # run in large, cheap batches.
         batch = min(2 * batch, max_batch)
-        idx = torch.randint(0, k, (3 * b,), generator=generator, device=device)
-        # index_select on a flat index: about half the cost of src_c[idx] with a (b, 3) index.
-        s = src_c.index_select(0, idx).view(b, 3, 3)
-        d = dst_c.index_select(0, idx).view(b, 3, 3)
-        # Squared edge lengths 0-1, 1-2, 2-0 (roll + square: ~4x cheaper than fancy indexing
-        # and norms on the CPU). Strict inequalities as in Open3D: a repeated point fails.
-        edge_s = s - s.roll(-1, dims=1)
-        edge_d = d - d.roll(-1, dims=1)
-        len_s, len_d = (edge_s * edge_s).sum(2), (edge_d * edge_d).sum(2)
-        keep = ((len_s > ratio_sq * len_d) & (len_d > ratio_sq * len_s)).all(1)
-        keep_idx = keep.nonzero().squeeze(1)
-        if keep_idx.numel() == 0:
+        if cfg.sampling == "compatible":
+            idx = compatible_triples(src_c, dst_c, b, tolerance, 2.0 * thr, generator).flatten()
+        else:
+            idx = torch.randint(0, k, (3 * b,), generator=generator, device=device)
+        rows = idx.numel() // 3
+        if rows == 0:
             continue
-        s, d = s[keep_idx], d[keep_idx]
+        # index_select on a flat index: about half the cost of src_c[idx] with a (b, 3) index.
+        s = src_c.index_select(0, idx).view(rows, 3, 3)
+        d = dst_c.index_select(0, idx).view(rows, 3, 3)
+        if cfg.sampling != "compatible":
+            # Squared edge lengths 0-1, 1-2, 2-0 (roll + square: ~4x cheaper than fancy indexing
+            # and norms on the CPU). Strict inequalities as in Open3D: a repeated point fails.
+            # Compatible triples passed an absolute form of this test already: the relative one
+            # (5 % of a 60 mm edge is 3 mm) rejects most correct triples at 5 mm voxels.
+            edge_s = s - s.roll(-1, dims=1)
+            edge_d = d - d.roll(-1, dims=1)
+            len_s, len_d = (edge_s * edge_s).sum(2), (edge_d * edge_d).sum(2)
+            keep = ((len_s > ratio_sq * len_d) & (len_d > ratio_sq * len_s)).all(1)
+            keep_idx = keep.nonzero().squeeze(1)
+            if keep_idx.numel() == 0:
+                continue
+            s, d = s[keep_idx], d[keep_idx]
         rot, trans = kabsch(s, d)
         moved = s @ rot.transpose(1, 2) + trans.unsqueeze(1)
         close = ((moved - d).square().sum(2) < thr_sq).all(1) & torch.isfinite(rot).flatten(1).all(1)
@@ -226,8 +248,11 @@ def ransac_torch(
         coeffs = _hypothesis_coefficients(rot, trans)
         costs = _truncated_costs(coeffs, features, thr_sq, chunk, buffer)
         if pool_size:
-            pool_costs = torch.cat([pool_costs, costs])
-            pool_rot, pool_trans = torch.cat([pool_rot, rot]), torch.cat([pool_trans, trans])
+            # Only the cheapest new hypotheses can enter the pool: suppression walks the rest
+            # in cost order, so a bounded prefix keeps its cost independent of the batch size.
+            top = torch.topk(costs, min(_POOL_CANDIDATES, costs.numel()), largest=False).indices
+            pool_costs = torch.cat([pool_costs, costs[top]])
+            pool_rot, pool_trans = torch.cat([pool_rot, rot[top]]), torch.cat([pool_trans, trans[top]])
             order = _distinct(pool_costs, pool_rot, pool_trans, spread, min_shift, pool_size)
             pool_costs, pool_rot, pool_trans = pool_costs[order], pool_rot[order], pool_trans[order]
         pick = int(costs.argmin())
