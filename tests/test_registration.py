@@ -454,12 +454,16 @@ def test_roc_auc_hand_cases() -> None:
 # Compatibility-guided sampling
 
 
-def test_compatible_triples_are_pairwise_compatible(ape_points, pose) -> None:
+def _corresponded(ape_points, pose, n_pairs: int, ratio: float, seed: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """(K, 3) float32 corresponded source and destination points; the first n_true are correct."""
     src, _ = ape_points
-    R, t = pose
-    dst, pairs, _ = _correspondences(src, R, t, 1500, 0.1, 0.5, seed=11)
-    s = torch.as_tensor(src[pairs[:, 0]], dtype=torch.float32)
-    d = torch.as_tensor(dst[pairs[:, 1]], dtype=torch.float32)
+    dst, pairs, true_inliers = _correspondences(src, *pose, n_pairs, ratio, 0.5, seed=seed)
+    as_tensor = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    return as_tensor(src[pairs[:, 0]]), as_tensor(dst[pairs[:, 1]]), len(true_inliers)
+
+
+def test_compatible_triples_are_pairwise_compatible(ape_points, pose) -> None:
+    s, d, _ = _corresponded(ape_points, pose, 1500, 0.1, seed=11)
     triples = compatible_triples(s, d, 4000, 6.0, 8.0, torch.Generator().manual_seed(0))
     assert triples.ndim == 2 and triples.shape[1] == 3 and 0 < len(triples) <= 4000
     for a, b in [(0, 1), (1, 2), (0, 2)]:
@@ -476,14 +480,10 @@ def test_compatible_triples_are_pairwise_compatible(ape_points, pose) -> None:
 def test_compatible_sampling_draws_far_more_all_correct_triples(ape_points, pose) -> None:
     """At 3 % correct pairs a uniform triple is all-correct with p = 2.7e-5; guided draws must do
     far better, which is what makes RANSAC work at the inlier ratios of weak features."""
-    src, _ = ape_points
-    R, t = pose
-    dst, pairs, true_inliers = _correspondences(src, R, t, 2000, 0.03, 0.5, seed=12)
-    s = torch.as_tensor(src[pairs[:, 0]], dtype=torch.float32)
-    d = torch.as_tensor(dst[pairs[:, 1]], dtype=torch.float32)
+    s, d, n_true = _corresponded(ape_points, pose, 2000, 0.03, seed=12)
     triples = compatible_triples(s, d, 20000, 8.0, 8.0, torch.Generator().manual_seed(1))
-    share = float((triples < len(true_inliers)).all(1).float().mean())
-    assert share > 10 * 0.03**3  # measured 18x
+    share = float((triples < n_true).all(1).float().mean())
+    assert share > 10 * 0.03**3  # measured 22x
 
 
 def test_compatible_sampling_recovers_pose_uniform_misses(ape_points, pose) -> None:
