@@ -71,3 +71,26 @@ def test_bundled_model_finds_poses_on_fresh_renders(bundle) -> None:
 
 
 MIN_SUCCESS = 0.15
+
+
+def test_calibration_counts_absent_objects_as_negatives(bundle, tmp_path) -> None:
+    """Calibration adds the whole-scene poses of the objects missing from each frame, all as
+    negatives: without them the confidence never sees a pose laid over clutter."""
+    from training.publish import absent_object_evidence, calibrate_confidence
+    from training.synth.config import SynthConfig
+    from training.synth.writer import render_split
+
+    cfg = SynthConfig.model_validate({"frames_per_scene": 2})
+    cfg = SynthConfig.model_validate({**cfg.model_dump(), "camera": cfg.camera.scaled(320, 240).model_dump()})
+    render_split(LMO_MODELS, tmp_path / "split", scenes=1, seed=FRESH_SEED, cfg=cfg, object_ids=[1, 5, 6, 9],
+                 workers=1, progress=False)
+    absent = absent_object_evidence(bundle, tmp_path / "split")
+    # 4 of the 8 objects are missing from both frames; a search may also come back empty.
+    assert 0 < len(absent) <= 8 and all(len(e) == 6 for e in absent)
+    section = calibrate_confidence(bundle, tmp_path / "split", prior="gt")
+    calibration = section["calibration"]
+    assert calibration["absent_object_negatives"] == len(absent)  # seeded: the same poses again
+    assert calibration["samples"] - calibration["positives"] >= len(absent)
+    without = calibrate_confidence(bundle, tmp_path / "split", prior="gt", absent_negatives=False)["calibration"]
+    assert without["absent_object_negatives"] == 0
+    assert without["samples"] == calibration["samples"] - len(absent)

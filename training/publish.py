@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from fcgf6d.bundle import FORMAT_VERSION, ModelBundle, ObjectEntry, PreprocessConfig, bundle_files, load_bundle
-from fcgf6d.estimator import EstimatorConfig
+from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator
 from fcgf6d.features import compute_features
 from fcgf6d.geometry import sample_indices, voxelize
 from fcgf6d.nets import UNetConfig
@@ -32,7 +32,7 @@ from fcgf6d.objects import ObjectModel, sample_surface
 from fcgf6d.registration import ConfidenceModel, roc_auc
 from model_store import ModelStore
 
-__all__ = ["build_object_cache", "calibrate_confidence", "code_revision", "publish_networks"]
+__all__ = ["absent_object_evidence", "build_object_cache", "calibrate_confidence", "code_revision", "publish_networks"]
 
 POOL_POINTS = 20_000
 
@@ -77,8 +77,36 @@ def build_object_cache(
     return entries
 
 
-def calibrate_confidence(bundle: ModelBundle, split: str | Path, prior: str = "none", max_frames: int | None = None) -> dict[str, Any]:
+def absent_object_evidence(bundle: ModelBundle, split: str | Path, max_frames: int | None = None) -> list[list[float]]:
+    """Evidence of the poses the estimator returns, searching the whole scene, for catalogue
+    objects that are NOT in a frame: poses that must count as wrong.
+
+    Without them the confidence only ever sees objects that are present (with their box), and
+    learns nothing about a pose laid over clutter by a whole-scene search.
+    """
+    from training.bop import BopSplit
+
+    estimator = PoseEstimator(bundle)
+    reader = BopSplit(split)
+    evidence: list[list[float]] = []
+    for index in range(min(len(reader), max_frames or len(reader))):
+        sample = reader[index]
+        absent = sorted(set(bundle.objects) - {inst.obj_id for inst in sample.instances})
+        if not absent:
+            continue
+        frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
+        evidence += [list(p.evidence) for p in estimator.estimate(frame, objects=absent).poses]
+    return evidence
+
+
+def calibrate_confidence(
+    bundle: ModelBundle, split: str | Path, prior: str = "none", max_frames: int | None = None, absent_negatives: bool = True
+) -> dict[str, Any]:
     """Fit the confidence model on a calibration split (never the test split).
+
+    The samples are the pose of every visible instance (positive when ADD(S) < 0.1 d) and, with
+    ``absent_negatives``, the whole-scene poses of the objects missing from each frame (all
+    negative, see ``absent_object_evidence``).
 
     Returns the manifest's `confidence` section: model weights, the decision threshold (the
     score at which the fitted probability of ADD(S) < 0.1 d is 0.5) and the ROC AUC on the
@@ -90,9 +118,13 @@ def calibrate_confidence(bundle: ModelBundle, split: str | Path, prior: str = "n
     found = [r for r in report.records if r.found]
     if not found:
         raise ValueError(f"no poses were returned on {split}: nothing to calibrate the confidence on")
-    features = np.array([r.evidence for r in found], np.float64)
-    labels = np.array([r.success for r in found], np.float64)
-    calibration: dict[str, Any] = {"split": str(split), "prior": prior, "samples": int(len(labels)), "positives": int(labels.sum())}
+    absent = absent_object_evidence(bundle, split, max_frames) if absent_negatives else []
+    features = np.array([r.evidence for r in found] + absent, np.float64)
+    labels = np.array([r.success for r in found] + [False] * len(absent), np.float64)
+    calibration: dict[str, Any] = {
+        "split": str(split), "prior": prior, "samples": int(len(labels)), "positives": int(labels.sum()),
+        "absent_object_negatives": len(absent),
+    }
     if 0 < labels.sum() < len(labels):
         model = ConfidenceModel.fit(features, labels)
         calibration["roc_auc"] = float(roc_auc(np.array([model(f) for f in features]), labels))
