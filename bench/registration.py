@@ -9,8 +9,8 @@ camera-facing half of the posed points (+ Gaussian noise) and uniform clutter ar
 and K correspondences of which a chosen share are correct (the rest pair random model points
 with random scene points). Both backends get the same clouds, pairs, thresholds and iteration
 budget (``--sampling compatible`` adds torch runs that draw distance-compatible triples,
-``fcgf6d.registration.sampling``); the table gives the ADD(S)-0.1d success rate and the median over problems of the time of
-``register`` (the fastest of ``--repeats`` runs, since the CPU may be shared), on the CPU
+``fcgf6d.registration.sampling``); the table gives the ADD(S)-0.1d success rate and the median
+over problems of the time of ``register`` (the fastest of ``--repeats`` runs, since the CPU may be shared), on the CPU
 (``--threads`` threads for torch and Open3D's OpenMP) and on CUDA if present.
 """
 

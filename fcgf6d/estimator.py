@@ -75,7 +75,7 @@ class EstimatorConfig(BaseModel):
     refine_hypotheses: int = Field(64, ge=1, le=64)
     # "compatible": RANSAC draws distance-compatible triples (fcgf6d.registration.sampling);
     # with top-8 matching in crops it lifted ADD(S)-0.1d on the calibration split from 0.37 to
-    # ~0.49 (lmo@2, GT boxes, mean of seeds).
+    # 0.46-0.50 (lmo@2 networks, GT boxes, three RANSAC seeds).
     sampling: Literal["uniform", "compatible"] = "uniform"
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)

@@ -52,8 +52,9 @@ def compatible_triples(
     """Up to ``count`` correspondence triples, each pairwise distance-compatible.
 
     Each seed is drawn uniformly; its second point is the first compatible one of ``candidates``
-    random correspondences, its third the next of them compatible with both. A random candidate set keeps the share of correct points among the
-    compatible ones what it is over all K, at O(count x candidates) instead of O(count x K).
+    random correspondences, its third the next of them compatible with both. A random candidate
+    set keeps the share of correct points among the compatible ones what it is over all K, at
+    O(count x candidates) instead of O(count x K).
 
     Args:
         src, dst: (K, 3) float corresponded source and destination points, mm, one device.
