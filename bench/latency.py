@@ -8,6 +8,11 @@ saw), on the CPU and on CUDA when present.
     python bench/latency.py                                   # lmo@production from the default store
     python bench/latency.py --model-store /models --model lmo@3 --devices cpu --repeats 5 --json out.json
     python bench/latency.py --random-weights MinkUNet34       # no trained model needed: random weights
+    python bench/latency.py --prior gt --scene-points 20000   # with detection boxes (crop-trained models)
+
+With `--prior gt` each request carries the ground-truth visible boxes of the first N instances in
+the frame as `detections` (a perfect detector) and asks for their objects; the "objects" column
+then counts the instances searched, at most the frame's.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator  # noqa: E402
+from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, ModelStoreError, default_root  # noqa: E402
 from service.imaging import decode_depth, decode_rgb  # noqa: E402
@@ -37,8 +42,12 @@ DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
 STAGES = ("decode", "preprocess", "network", "registration", "total")
 
 
-def render_frames(models_dir: Path, count: int, seed: int, size: tuple[int, int]) -> list[tuple[bytes, bytes, np.ndarray]]:
-    """`count` rendered frames as (rgb PNG, depth PNG, K (3, 3)), as a client would send them."""
+RenderedFrame = tuple[bytes, bytes, np.ndarray, list[Detection]]
+
+
+def render_frames(models_dir: Path, count: int, seed: int, size: tuple[int, int]) -> list[RenderedFrame]:
+    """`count` rendered frames as (rgb PNG, depth PNG, K (3, 3), ground-truth visible boxes of the
+    instances with visib_fract >= 0.1), as a client with a detector would send them."""
     from fcgf6d.objects import LMO_NAMES, load_catalogue
     from training.synth.config import CameraConfig, SynthConfig
     from training.synth.writer import render_scene
@@ -49,7 +58,8 @@ def render_frames(models_dir: Path, count: int, seed: int, size: tuple[int, int]
     for scene_id in range(count):
         (frame,) = render_scene(catalogue, cfg, seed, scene_id, nthreads=1)
         rgb = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
-        frames.append((rgb, cv2.imencode(".png", frame.depth_mm)[1].tobytes(), np.asarray(frame.K, np.float64)))
+        boxes = [Detection(i.obj_id, tuple(float(v) for v in i.bbox_visib)) for i in frame.instances if i.visib_fract >= 0.1]
+        frames.append((rgb, cv2.imencode(".png", frame.depth_mm)[1].tobytes(), np.asarray(frame.K, np.float64), boxes))
     return frames
 
 
@@ -71,19 +81,21 @@ def random_weights_store(arch: str, models_dir: Path, root: Path) -> str:
     return f"bench@{version}"
 
 
-def time_once(estimator: PoseEstimator, frame: tuple[bytes, bytes, np.ndarray], objects: list[int]) -> dict[str, float]:
+def time_once(
+    estimator: PoseEstimator, frame: RenderedFrame, objects: list[int], detections: list[Detection] = ()
+) -> dict[str, float]:
     """One request's stages in ms, as the service runs them (decode -> prepare -> network -> solve)."""
-    rgb_png, depth_png, K = frame
+    rgb_png, depth_png, K, _ = frame
     start = time.perf_counter()
     rgb, depth = decode_rgb(rgb_png, 1 << 26), decode_depth(depth_png, 1 << 26)
     decoded = time.perf_counter()
-    scene = estimator.prepare(Frame(rgb, depth, K, 1.0))
+    scene = estimator.prepare(Frame(rgb, depth, K, 1.0), detections)
     prepared = time.perf_counter()
     feats = estimator.scene_features([scene])[0]
     if feats.whole.is_cuda:
         torch.cuda.synchronize()
     networked = time.perf_counter()
-    _, _, timings = estimator.solve(scene, feats, objects=objects)
+    _, _, timings = estimator.solve(scene, feats, objects=objects, detections=detections)
     end = time.perf_counter()
     return {
         "decode": (decoded - start) * 1e3, "preprocess": (prepared - decoded) * 1e3, "network": (networked - prepared) * 1e3,
@@ -107,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--ransac-iterations", type=int, default=None)
     parser.add_argument("--hypotheses", type=int, default=None, help="verified RANSAC poses (default: the checkpoint's)")
+    parser.add_argument("--prior", choices=["none", "gt"], default="none", help="gt: send the ground-truth boxes")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.threads:
@@ -136,14 +149,17 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 estimator = PoseEstimator(bundle, cfg)
                 for n_objects in (int(v) for v in args.objects.split(",")):
-                    objects = ids[:n_objects]
-                    runs = []
+                    runs, searched = [], []
                     for frame in frames:
-                        time_once(estimator, frame, objects)  # warm-up (kernel maps, allocator)
-                        runs += [time_once(estimator, frame, objects) for _ in range(args.repeats)]
-                    row = {"device": device, "objects": len(objects), "V_S": n_points,
+                        detections = frame[3][:n_objects] if args.prior == "gt" else []
+                        objects = sorted({d.object_id for d in detections}) if detections else ids[:n_objects]
+                        searched.append(len(detections) or len(objects))
+                        time_once(estimator, frame, objects, detections)  # warm-up (kernel maps, allocator)
+                        runs += [time_once(estimator, frame, objects, detections) for _ in range(args.repeats)]
+                    objects = range(min(searched))
+                    row = {"device": device, "prior": args.prior, "objects": len(objects), "V_S": n_points,
                            "points_seen": int(statistics.median(r["scene_points"] for r in runs))}
-                    params = {"model": f"{loaded.name}@{loaded.version}", "device": device, "objects": len(objects),
+                    params = {"model": f"{loaded.name}@{loaded.version}", "device": device, "prior": args.prior, "objects": len(objects),
                               "scene_points": n_points, "size": args.size, "threads": torch.get_num_threads()}
                     for stage in STAGES:
                         values = sorted(r[stage] for r in runs)

@@ -40,7 +40,7 @@ def _frame_parts(size: tuple[int, int]) -> dict:
         sys.path.insert(0, str(REPO / "bench"))
         from latency import DEFAULT_MODELS, render_frames
 
-        rgb, depth, K = render_frames(DEFAULT_MODELS, 1, seed=3, size=size)[0]
+        rgb, depth, K, _ = render_frames(DEFAULT_MODELS, 1, seed=3, size=size)[0]
     except Exception as exc:  # noqa: BLE001 - any renderer problem: fall back to the synthetic frame
         from service.warmup import synthetic_frame
 

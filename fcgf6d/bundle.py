@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -48,6 +48,12 @@ class PreprocessConfig(BaseModel):
     normalize_features: bool = Field(False, description="L2-normalise network features (as trained)")
     crop_factor: float | None = Field(
         None, gt=0, description="trained on crops of this x diameter: detections are cropped alike at run time"
+    )
+    crop_resolution: Literal["full", "sampled"] = Field(
+        "full",
+        description="full: a detection crop is voxelised from every depth pixel inside it, as training "
+        "voxelises its crops; sampled: the crop keeps only the frame's V_S sampled voxels (~1/8 of "
+        "them at 5 mm), which manifests written before this field recorded their metrics with",
     )
 
 
@@ -152,7 +158,11 @@ def load_bundle(
     if fmt != FORMAT_VERSION:
         raise ValueError(f"checkpoint format {fmt} is not supported by this code (supports {FORMAT_VERSION})")
     network = UNetConfig.model_validate(manifest["network"])
-    preprocess = PreprocessConfig.model_validate(manifest["preprocess"])
+    pre_fields = dict(manifest["preprocess"])
+    # Manifests older than `crop_resolution` were measured (and their confidence calibrated) on
+    # crops of the frame's sample: keep serving them the way their recorded metrics say.
+    pre_fields.setdefault("crop_resolution", "sampled")
+    preprocess = PreprocessConfig.model_validate(pre_fields)
     scene_net = build_unet(network)
     missing, unexpected = scene_net.load_state_dict(scene_state, strict=False)
     if missing or unexpected:

@@ -107,8 +107,9 @@ class PoseEstimator:
         """Hole-fill, back-project, sample V_S points and voxelise at the checkpoint's Q.
 
         When the checkpoint was trained on object crops (`preprocess.crop_factor`), each detection
-        also gets a crop as in training: the scene points within crop_factor x diameter of the
-        median of the points inside its box.
+        also gets a crop as in training: the points within crop_factor x diameter of the median of
+        the points inside its box, voxelised from the full-resolution cloud (or taken from the V_S
+        sample when `preprocess.crop_resolution` is "sampled").
         """
         start = time.perf_counter()
         pre = self.bundle.preprocess
@@ -132,21 +133,38 @@ class PoseEstimator:
             K=np.asarray(frame.K, dtype=np.float64),
         )
         if pre.crop_factor is not None:
-            prepared.crops = [c for det in detections if (c := self._crop(prepared, det)) is not None]
+            # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
+            # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
+            source = (points, colors, pixels, None) if pre.crop_resolution == "full" else (
+                prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)
+            prepared.crops = [c for det in detections if (c := self._crop(*source, det, rng)) is not None]
         prepared.timings_ms["preprocess"] = (time.perf_counter() - start) * 1e3
         return prepared
 
-    def _crop(self, scene: PreparedScene, det: Detection) -> SceneCrop | None:
+    def _crop(
+        self, points_mm: np.ndarray, colors: np.ndarray, pixels: np.ndarray, coords: np.ndarray | None,
+        det: Detection, rng: np.random.Generator,
+    ) -> SceneCrop | None:
+        """The points of (points_mm, colors, pixels) within crop_factor x diameter of the median of
+        those inside the detection box. coords None: voxelise them at Q (at most V_S voxels), as
+        training did; else they are voxels already, with these coordinates."""
+        pre = self.bundle.preprocess
         entry = self.bundle.objects.get(int(det.object_id))
-        in_box = points_in_boxes(scene.pixels, [det.bbox])
+        in_box = points_in_boxes(pixels, [det.bbox])
         if entry is None or in_box.sum() < 3:
             return None
         # The median of the box's points lands on the object when it fills most of its box,
         # which a detector's box does; training centred its crops on the true centre.
-        centre = np.median(scene.points_mm[in_box], axis=0)
-        radius = float(self.bundle.preprocess.crop_factor) * entry.diameter_mm
-        indices = np.flatnonzero(((scene.points_mm - centre) ** 2).sum(1) <= radius**2)
-        return SceneCrop(int(det.object_id), tuple(det.bbox), indices, in_box[indices])
+        centre = np.median(points_mm[in_box], axis=0)
+        radius = float(pre.crop_factor) * entry.diameter_mm
+        inside = np.flatnonzero(((points_mm - centre) ** 2).sum(1) <= radius**2)
+        if coords is None:
+            vox = voxelize(points_mm[inside], pre.voxel_mm, mode="random", rng=rng)
+            sel = sample_indices(len(vox.representative), pre.scene_points, rng)
+            rows, crop_coords = inside[vox.representative[sel]], vox.coords[sel]
+        else:
+            rows, crop_coords = inside, coords[inside]
+        return SceneCrop(int(det.object_id), tuple(det.bbox), points_mm[rows], colors[rows], pixels[rows], crop_coords, in_box[rows])
 
     def scene_features(self, scenes: Sequence[PreparedScene]) -> list[SceneFeatures]:
         """ONE network pass for several prepared frames and their detection crops (each a cloud
@@ -154,11 +172,9 @@ class PoseEstimator:
         use_rgb = self.bundle.preprocess.use_rgb
         coords, feats_in, owners = [], [], []
         for i, scene in enumerate(scenes):
-            for rows in [None, *(c.indices for c in scene.crops)]:
-                pick = slice(None) if rows is None else rows
-                colors = scene.colors[pick]
-                coords.append(scene.coords[pick])
-                feats_in.append(colors if use_rgb else np.ones((len(colors), 1), np.float32))
+            for cloud in [scene, *scene.crops]:
+                coords.append(cloud.coords)
+                feats_in.append(cloud.colors if use_rgb else np.ones((len(cloud.colors), 1), np.float32))
                 owners.append(i)
         with torch.inference_mode():
             feats = compute_features(
@@ -227,15 +243,16 @@ class PoseEstimator:
     def _search_regions(
         self, scene: PreparedScene, scene_feats: SceneFeatures, entry: ObjectEntry, boxes: list[tuple[float, float, float, float]] | None
     ) -> list[tuple[np.ndarray, torch.Tensor]]:
-        """(scene rows, their features) to match the object against: its detection crops when the
-        checkpoint uses crops, else the whole scene's points inside its boxes (or all of them)."""
+        """(scene points (C, 3) mm, their features (C, F)) to match the object against: the in-box
+        points of its detection crops when the checkpoint uses crops, else the whole scene's points
+        inside its boxes (or all of them)."""
         wanted = {tuple(b) for b in boxes or ()}
         crops = [(c, f) for c, f in zip(scene.crops, scene_feats.crops) if c.object_id == entry.id and c.bbox in wanted]
         if crops:
-            return [(c.indices[c.in_box], f[torch.as_tensor(np.flatnonzero(c.in_box), device=f.device)]) for c, f in crops]
+            return [(c.points_mm[c.in_box], f[torch.as_tensor(np.flatnonzero(c.in_box), device=f.device)]) for c, f in crops]
         rows = np.arange(len(scene.points_mm)) if not boxes else np.flatnonzero(points_in_boxes(scene.pixels, boxes))
         whole = scene_feats.whole
-        return [(rows, whole[torch.as_tensor(rows, device=whole.device)])]
+        return [(scene.points_mm[rows], whole[torch.as_tensor(rows, device=whole.device)])]
 
     def _solve_object(
         self,
@@ -249,7 +266,8 @@ class PoseEstimator:
         timings: dict[str, float],
     ) -> list[PoseResult]:
         voxel = self.bundle.preprocess.voxel_mm
-        active = np.ones(len(scene.points_mm), bool)  # scene points no accepted pose explains yet
+        removal_mm = max(2.0 * voxel, 0.05 * entry.diameter_mm)
+        accepted: list[np.ndarray] = []  # posed model points of the accepted instances
         obj_points = entry.points_mm.cpu().numpy().astype(np.float64)
         obj_normals = entry.normals.cpu().numpy().astype(np.float64)
         spacing = point_spacing_mm(obj_points)  # once per object, not once per scored pose
@@ -264,17 +282,20 @@ class PoseEstimator:
             device=self.bundle.device.type if self.cfg.registration_backend == "torch" else None,
         )
         results: list[PoseResult] = []
-        for rows, feats in self._search_regions(scene, scene_feats, entry, boxes):
+        for region_mm, feats in self._search_regions(scene, scene_feats, entry, boxes):
+            # Region points no accepted pose explains yet (regions of two boxes may overlap).
+            active = np.ones(len(region_mm), bool)
+            for posed in accepted:
+                active &= ~_points_near(region_mm, posed, removal_mm)
             while len(results) < max_instances:
                 start = time.perf_counter()
-                keep = active[rows]
-                scene_idx = rows[keep]
+                scene_idx = np.flatnonzero(active)
                 if len(scene_idx) < 3:
                     break
-                sub_feats = feats[torch.as_tensor(np.flatnonzero(keep), device=feats.device)]
+                sub_feats = feats[torch.as_tensor(scene_idx, device=feats.device)]
                 pairs = mutual_nearest(entry.features, sub_feats, budget_mb=self.cfg.matching_budget_mb, top_k=self.cfg.matching_top_k)
                 pairs = pairs.cpu().numpy()
-                candidates = register_hypotheses(obj_points, scene.points_mm[scene_idx].astype(np.float64), pairs, reg_cfg)
+                candidates = register_hypotheses(obj_points, region_mm[scene_idx].astype(np.float64), pairs, reg_cfg)
                 timings["registration"] += (time.perf_counter() - start) * 1e3
                 if not candidates[0].ok:
                     break
@@ -301,8 +322,8 @@ class PoseEstimator:
                 )
                 # Remove the scene points the accepted pose explains, then look for another instance.
                 posed = obj_points @ np.asarray(R).T + np.asarray(t)
-                near = _points_near(scene.points_mm[scene_idx], posed, radius=max(2.0 * voxel, 0.05 * entry.diameter_mm))
-                active[scene_idx[near]] = False
+                accepted.append(posed)
+                active[scene_idx[_points_near(region_mm[scene_idx], posed, removal_mm)]] = False
         return results
 
     def _score(

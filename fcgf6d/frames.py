@@ -75,15 +75,21 @@ class PreparedScene:
 
 @dataclass(frozen=True)
 class SceneCrop:
-    """The scene points around one detection, for checkpoints trained on object crops.
+    """The scene around one detection, for checkpoints trained on object crops: its own voxels
+    (from the full-resolution cloud, as in training, or from the frame's sample for older
+    checkpoints), the network's input for this detection.
 
-    indices: (C,) int64 rows of the prepared scene inside the crop sphere (the network input).
+    points_mm: (C, 3) float32, one point per voxel; colors: (C, 3) float32 in [0, 1];
+    pixels: (C, 2) int32 [row, col]; coords: (C, 3) int32 voxel coordinates;
     in_box: (C,) bool, which of them lie inside the detection box (the points matched).
     """
 
     object_id: int
     bbox: tuple[float, float, float, float]
-    indices: np.ndarray
+    points_mm: np.ndarray
+    colors: np.ndarray
+    pixels: np.ndarray
+    coords: np.ndarray
     in_box: np.ndarray
 
 

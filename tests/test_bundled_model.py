@@ -38,39 +38,57 @@ def test_bundled_store_verifies_and_is_small() -> None:
 
 
 def test_bundled_model_finds_poses_on_fresh_renders(bundle) -> None:
+    """Production finds most poses on fresh renders, and its full-resolution crops do better than
+    crops of the frame's sample (what lmo@1-4 served) on the same frames and boxes."""
+    import dataclasses
+
     from training.synth.config import SynthConfig
     from training.synth.writer import render_scene
 
     catalogue = load_catalogue(LMO_MODELS, names=LMO_NAMES)
-    estimator = PoseEstimator(bundle)
-    cfg = SynthConfig(frames_per_scene=1)
-    successes, confidences = [], []
-    for scene_id in range(3):
-        (frame,) = render_scene(catalogue, cfg, FRESH_SEED, scene_id, nthreads=1)
+    sampled_bundle = dataclasses.replace(bundle, preprocess=bundle.preprocess.model_copy(update={"crop_resolution": "sampled"}))
+    estimators = {"full": PoseEstimator(bundle), "sampled": PoseEstimator(sampled_bundle)}
+    successes: dict[str, list[bool]] = {"full": [], "sampled": []}
+    confidences = []
+    for scene_id in range(8):
+        (frame,) = render_scene(catalogue, SynthConfig(frames_per_scene=1), FRESH_SEED, scene_id, nthreads=1)
         instances = [i for i in frame.instances if i.visib_fract >= 0.5]
         detections = [Detection(i.obj_id, gt_box(np.asarray(i.mask_visib))) for i in instances]
-        scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections)
-        feats = estimator.scene_features([scene])[0]
-        for inst, det in zip(instances, detections):
-            poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=[det])
-            entry = bundle.objects[inst.obj_id]
-            if not poses:
-                successes.append(False)
-                continue
-            err = add_or_adds(entry.points_mm.numpy().astype(np.float64), np.asarray(inst.R_m2c), np.asarray(inst.t_m2c),
-                              poses[0].R, poses[0].t, entry.symmetric)
-            successes.append(err < 0.1 * entry.diameter_mm)
-            confidences.append((poses[0].confidence, err < 0.1 * entry.diameter_mm))
-    rate = float(np.mean(successes))
-    # Random features give ~0 here; the held-out figure is in the manifest and the README.
-    assert len(successes) >= 8 and rate >= MIN_SUCCESS, f"ADD(S)-0.1d {rate:.2f} on {len(successes)} instances"
+        for mode, estimator in estimators.items():
+            scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections)
+            feats = estimator.scene_features([scene])[0]
+            for inst, det in zip(instances, detections):
+                poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=[det])
+                entry = bundle.objects[inst.obj_id]
+                if not poses:
+                    successes[mode].append(False)
+                    continue
+                err = add_or_adds(entry.points_mm.numpy().astype(np.float64), np.asarray(inst.R_m2c),
+                                  np.asarray(inst.t_m2c), poses[0].R, poses[0].t, entry.symmetric)
+                successes[mode].append(err < 0.1 * entry.diameter_mm)
+                if mode == "full":
+                    confidences.append((poses[0].confidence, err < 0.1 * entry.diameter_mm))
+    rate = {mode: float(np.mean(s)) for mode, s in successes.items()}
+    # Measured 0.81 (full) and 0.61 (sampled) on these 31 instances; random features give ~0.
+    assert len(successes["full"]) >= 25 and rate["full"] >= MIN_SUCCESS, rate
+    assert rate["full"] > rate["sampled"], rate
     good = [c for c, ok in confidences if ok]
     bad = [c for c, ok in confidences if not ok]
     if good and bad:
         assert np.mean(good) > np.mean(bad), "the confidence ranks correct poses above wrong ones"
 
 
-MIN_SUCCESS = 0.15
+MIN_SUCCESS = 0.65
+
+
+def test_older_versions_keep_the_crops_their_metrics_were_measured_on(bundle) -> None:
+    """Manifests written before `crop_resolution` existed (lmo@1-4) serve crops of the frame's
+    V_S sample, as their recorded metrics and calibration were measured; production says "full"."""
+    store = ModelStore(default_root())
+    assert "crop_resolution" not in store.verify("lmo@4")["preprocess"]
+    assert load_bundle_from_store(store, "lmo@4", "cpu").preprocess.crop_resolution == "sampled"
+    assert store.verify(REF)["preprocess"]["crop_resolution"] == "full"
+    assert bundle.preprocess.crop_resolution == "full"
 
 
 def test_calibration_counts_absent_objects_as_negatives(bundle, tmp_path) -> None:

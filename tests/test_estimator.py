@@ -169,3 +169,50 @@ def test_unknown_object_and_bad_arguments_raise(scene) -> None:
         estimator.solve(prepared, feats, max_instances=0)
     with pytest.raises(ValueError, match="rows"):
         estimator.solve(prepared, feats[:10])
+
+
+def _crop_bundle(bundle: ModelBundle, resolution: str) -> ModelBundle:
+    import dataclasses
+
+    pre = bundle.preprocess.model_copy(update={"crop_factor": 0.75, "crop_resolution": resolution})
+    return dataclasses.replace(bundle, preprocess=pre)
+
+
+def test_detection_crops_are_voxelised_from_the_full_resolution_cloud(scene) -> None:
+    """A crop holds every occupied voxel of its sphere, as training crops do, not the ~1/10 of
+    them that survive the frame's V_S sample; "sampled" (older checkpoints) keeps the sample."""
+    from fcgf6d.geometry import backproject, fill_depth_holes, voxelize
+
+    frame, catalogue, twice = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
+    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
+    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    full = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000))
+    sampled = PoseEstimator(_crop_bundle(bundle, "sampled"), EstimatorConfig(ransac_iterations=3000))
+    scene_full, scene_sampled = full.prepare(rgbd, [det]), sampled.prepare(rgbd, [det])
+    (crop,), (crop_s,) = scene_full.crops, scene_sampled.crops
+    q = bundle.preprocess.voxel_mm
+
+    # Independently: the full-resolution points of the sphere around the box points' median.
+    cloud = backproject(fill_depth_holes(np.asarray(frame.depth_mm, np.float32), max_depth_mm=4000.0), rgbd.K)
+    x, y, w, h = det.bbox
+    rows, cols = cloud.pixels[:, 0], cloud.pixels[:, 1]
+    centre = np.median(cloud.points_mm[(cols >= x) & (cols < x + w) & (rows >= y) & (rows < y + h)], axis=0)
+    radius = 0.75 * bundle.objects[twice].diameter_mm
+    sphere = cloud.points_mm[((cloud.points_mm - centre) ** 2).sum(1) <= radius**2]
+    assert len(crop.points_mm) == len(voxelize(sphere, q).representative) < bundle.preprocess.scene_points
+    assert np.array_equal(crop.coords, np.floor(crop.points_mm / q).astype(np.int32))
+    assert len(np.unique(crop.coords, axis=0)) == len(crop.coords)
+    assert len(crop.points_mm) > 4 * len(crop_s.points_mm), (len(crop.points_mm), len(crop_s.points_mm))
+    # The sampled crop is a subset of the frame's sample.
+    sample = {tuple(p) for p in scene_sampled.points_mm.tolist()}
+    assert all(tuple(p) in sample for p in crop_s.points_mm.tolist())
+
+    # The network input per crop follows the crop; the pose is found inside the full crop.
+    feats = full.scene_features([scene_full])[0]
+    assert [len(f) for f in feats.crops] == [len(crop.points_mm)]
+    feats.crops = [oracle(crop)]
+    poses, _, _ = full.solve(scene_full, feats, objects=[twice], detections=[det])
+    assert len(poses) == 1
+    assert _errors(poses, frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm

@@ -109,6 +109,7 @@ def evaluate_bundle(
         scene = estimator.prepare(frame, [Detection(i.obj_id, b) for i, b in zip(instances, boxes) if b])
         feats = estimator.scene_features([scene])[0]
         shared_ms = (time.perf_counter() - start) * 1e3
+        crops = {(c.object_id, c.bbox): (c.points_mm, c.pixels, f) for c, f in zip(scene.crops, feats.crops)}
         for inst, box in zip(instances, boxes):
             entry = bundle.objects[inst.obj_id]
             detections = [Detection(inst.obj_id, box)] if box else []
@@ -117,15 +118,18 @@ def evaluate_bundle(
             solve_ms = (time.perf_counter() - start) * 1e3
             model_points = entry.points_mm.cpu().numpy().astype(np.float64)
             R_gt, t_gt = np.asarray(inst.R, np.float64), np.asarray(inst.t, np.float64).reshape(3)
-            # FMR's inlier ratio: mutual matches inside this instance's visible mask.
-            in_mask = inst.mask_visib[scene.pixels[:, 0], scene.pixels[:, 1]]
+            # FMR's inlier ratio: mutual matches inside this instance's visible mask, in the
+            # features the estimator matched (its detection crop, else the whole scene).
+            crop = crops.get((inst.obj_id, box)) if box else None
+            points_mm, pixels, cloud_feats = crop if crop else (scene.points_mm, scene.pixels, feats.whole)
+            in_mask = inst.mask_visib[pixels[:, 0], pixels[:, 1]]
             ratio = 0.0
             if in_mask.sum() >= 3:
                 idx = np.flatnonzero(in_mask)
-                pairs = mutual_nearest(entry.features, feats.whole[torch.as_tensor(idx, device=feats.whole.device)]).cpu().numpy()
+                pairs = mutual_nearest(entry.features, cloud_feats[torch.as_tensor(idx, device=cloud_feats.device)]).cpu().numpy()
                 if len(pairs):
                     src = model_points[pairs[:, 0]] @ R_gt.T + t_gt
-                    dist = np.linalg.norm(src - scene.points_mm[idx[pairs[:, 1]]], axis=1)
+                    dist = np.linalg.norm(src - points_mm[idx[pairs[:, 1]]], axis=1)
                     ratio = float(np.mean(dist < fmr_tau1_voxels * voxel))
             pose = poses[0] if poses else None
             rec = score_instance(
