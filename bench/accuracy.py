@@ -22,6 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator, points_in_boxes  # noqa: E402
+from fcgf6d.geometry import backproject, fill_depth_holes  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
 from training.baseline_fpfh import fpfh_pose  # noqa: E402
@@ -30,13 +31,20 @@ from training.evaluate import EvalReport, evaluate_bundle, gt_box, load_bundle_f
 
 
 def evaluate_fpfh(bundle, split: str, prior: str, max_frames: int | None, min_visib_fract: float = 0.1) -> EvalReport:
-    """The FPFH baseline on the estimator's prepared scene points (restricted to the box with a prior)."""
+    """The FPFH baseline: with a prior on every (hole-filled) depth point inside the box, as
+    the estimator's full-resolution crops see it (FPFH down-samples at Q itself); without one on
+    the estimator's V_S sampled scene points."""
     estimator = PoseEstimator(bundle)
+    pre = bundle.preprocess
     reader = BopSplit(split)
     records = []
     for index in range(min(len(reader), max_frames or len(reader))):
         sample = reader[index]
         scene = estimator.prepare(Frame(sample.rgb, sample.depth_mm, sample.K, 1.0))
+        depth = np.asarray(sample.depth_mm, np.float32)
+        cloud = backproject(fill_depth_holes(depth, max_depth_mm=pre.max_depth_mm) if pre.hole_filling else depth, sample.K)
+        near = cloud.points_mm[:, 2] <= pre.max_depth_mm
+        full_points, full_pixels = cloud.points_mm[near], cloud.pixels[near]
         for inst in sample.instances:
             if inst.obj_id not in bundle.objects or inst.visib_fract < min_visib_fract:
                 continue
@@ -45,7 +53,7 @@ def evaluate_fpfh(bundle, split: str, prior: str, max_frames: int | None, min_vi
             if prior == "gt":
                 box = gt_box(inst.mask_visib)
                 if box is not None:
-                    points = points[points_in_boxes(scene.pixels, [box])]
+                    points = full_points[points_in_boxes(full_pixels, [box])]
             start = time.perf_counter()
             R, t, fitness = fpfh_pose(entry.points_mm.cpu().numpy(), points, bundle.preprocess.voxel_mm)
             ms = (time.perf_counter() - start) * 1e3
