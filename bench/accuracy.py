@@ -22,7 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator, points_in_boxes  # noqa: E402
-from fcgf6d.geometry import backproject, fill_depth_holes  # noqa: E402
+from fcgf6d.geometry import backproject  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
 from training.baseline_fpfh import fpfh_pose  # noqa: E402
@@ -41,8 +41,8 @@ def evaluate_fpfh(bundle, split: str, prior: str, max_frames: int | None, min_vi
     for index in range(min(len(reader), max_frames or len(reader))):
         sample = reader[index]
         scene = estimator.prepare(Frame(sample.rgb, sample.depth_mm, sample.K, 1.0))
-        depth = np.asarray(sample.depth_mm, np.float32)
-        cloud = backproject(fill_depth_holes(depth, max_depth_mm=pre.max_depth_mm) if pre.hole_filling else depth, sample.K)
+        # The depth `prepare` hole-filled, so both methods see the same surface.
+        cloud = backproject(scene.depth_mm, scene.K)
         near = cloud.points_mm[:, 2] <= pre.max_depth_mm
         full_points, full_pixels = cloud.points_mm[near], cloud.pixels[near]
         for inst in sample.instances:

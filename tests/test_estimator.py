@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry, PreprocessConfig
-from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator
+from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator, points_in_boxes
 from fcgf6d.metrics import add_or_adds
 from fcgf6d.nets import UNetConfig, build_unet
 from fcgf6d.objects import LMO_NAMES, load_catalogue, sample_surface
@@ -196,9 +196,7 @@ def test_detection_crops_are_voxelised_from_the_full_resolution_cloud(scene) -> 
 
     # Independently: the full-resolution points of the sphere around the box points' median.
     cloud = backproject(fill_depth_holes(np.asarray(frame.depth_mm, np.float32), max_depth_mm=4000.0), rgbd.K)
-    x, y, w, h = det.bbox
-    rows, cols = cloud.pixels[:, 0], cloud.pixels[:, 1]
-    centre = np.median(cloud.points_mm[(cols >= x) & (cols < x + w) & (rows >= y) & (rows < y + h)], axis=0)
+    centre = np.median(cloud.points_mm[points_in_boxes(cloud.pixels, [det.bbox])], axis=0)
     radius = 0.75 * bundle.objects[twice].diameter_mm
     sphere = cloud.points_mm[((cloud.points_mm - centre) ** 2).sum(1) <= radius**2]
     assert len(crop.points_mm) == len(voxelize(sphere, q).representative) < bundle.preprocess.scene_points
