@@ -12,7 +12,9 @@ saw), on the CPU and on CUDA when present.
 
 With `--prior gt` each request carries the ground-truth visible boxes of the first N instances in
 the frame as `detections` (a perfect detector) and asks for their objects; the "objects" column
-then counts the instances searched, at most the frame's.
+then counts the instances searched, at most the frame's. As in the service, a request whose
+objects all have a box sends only the crops through the network (`--whole-scene always`: the
+whole-scene sample as well, the behaviour before; "points_seen" counts every point the network saw).
 """
 
 from __future__ import annotations
@@ -82,14 +84,15 @@ def random_weights_store(arch: str, models_dir: Path, root: Path) -> str:
 
 
 def time_once(
-    estimator: PoseEstimator, frame: RenderedFrame, objects: list[int], detections: list[Detection] = ()
+    estimator: PoseEstimator, frame: RenderedFrame, objects: list[int], detections: list[Detection] = (), skip_whole: bool = True
 ) -> dict[str, float]:
     """One request's stages in ms, as the service runs them (decode -> prepare -> network -> solve)."""
     rgb_png, depth_png, K, _ = frame
     start = time.perf_counter()
     rgb, depth = decode_rgb(rgb_png, 1 << 26), decode_depth(depth_png, 1 << 26)
     decoded = time.perf_counter()
-    scene = estimator.prepare(Frame(rgb, depth, K, 1.0), detections)
+    # The service tells `prepare` the objects asked for, so that crops alone can go through the network.
+    scene = estimator.prepare(Frame(rgb, depth, K, 1.0), detections, objects=objects if skip_whole else None)
     prepared = time.perf_counter()
     feats = estimator.scene_features([scene])[0]
     if feats.whole.is_cuda:
@@ -100,7 +103,7 @@ def time_once(
     return {
         "decode": (decoded - start) * 1e3, "preprocess": (prepared - decoded) * 1e3, "network": (networked - prepared) * 1e3,
         "registration": timings.get("registration", (end - networked) * 1e3), "total": (end - start) * 1e3,
-        "scene_points": float(len(scene.points_mm)),
+        "scene_points": float(scene.network_points),
     }
 
 
@@ -120,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ransac-iterations", type=int, default=None)
     parser.add_argument("--hypotheses", type=int, default=None, help="verified RANSAC poses (default: the checkpoint's)")
     parser.add_argument("--prior", choices=["none", "gt"], default="none", help="gt: send the ground-truth boxes")
+    parser.add_argument("--whole-scene", choices=["auto", "always"], default="auto",
+                        help="auto: as the service, only the crops go through the network when every object asked for "
+                        "has one; always: the whole-scene sample too (the behaviour before crops-only passes)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.threads:
@@ -154,13 +160,14 @@ def main(argv: list[str] | None = None) -> int:
                         detections = frame[3][:n_objects] if args.prior == "gt" else []
                         objects = sorted({d.object_id for d in detections}) if detections else ids[:n_objects]
                         searched.append(len(detections) or len(objects))
-                        time_once(estimator, frame, objects, detections)  # warm-up (kernel maps, allocator)
-                        runs += [time_once(estimator, frame, objects, detections) for _ in range(args.repeats)]
+                        skip = args.whole_scene == "auto"
+                        time_once(estimator, frame, objects, detections, skip)  # warm-up (kernel maps, allocator)
+                        runs += [time_once(estimator, frame, objects, detections, skip) for _ in range(args.repeats)]
                     objects = range(min(searched))
-                    row = {"device": device, "prior": args.prior, "objects": len(objects), "V_S": n_points,
+                    row = {"device": device, "prior": args.prior, "whole": args.whole_scene, "objects": len(objects), "V_S": n_points,
                            "points_seen": int(statistics.median(r["scene_points"] for r in runs))}
                     params = {"model": f"{loaded.name}@{loaded.version}", "device": device, "prior": args.prior, "objects": len(objects),
-                              "scene_points": n_points, "size": args.size, "threads": torch.get_num_threads()}
+                              "whole_scene": args.whole_scene, "scene_points": n_points, "size": args.size, "threads": torch.get_num_threads()}
                     for stage in STAGES:
                         values = sorted(r[stage] for r in runs)
                         row[f"{stage}_ms"] = statistics.median(values)

@@ -55,6 +55,13 @@ class PreprocessConfig(BaseModel):
         "voxelises its crops; sampled: the crop keeps only the frame's V_S sampled voxels (~1/8 of "
         "them at 5 mm), which manifests written before this field recorded their metrics with",
     )
+    measured_depth: Literal["kept", "smoothed"] = Field(
+        "kept",
+        description="kept: hole filling fills only pixels without a measurement; smoothed: the "
+        "completion also rewrote the measured pixels (5-20 mm toward the camera on noisy depth, and "
+        "foreground spread over background at edges), as manifests written before this field were "
+        "trained and measured",
+    )
 
 
 @dataclass(frozen=True)
@@ -162,6 +169,8 @@ def load_bundle(
     # Manifests older than `crop_resolution` were measured (and their confidence calibrated) on
     # crops of the frame's sample: keep serving them the way their recorded metrics say.
     pre_fields.setdefault("crop_resolution", "sampled")
+    # ... and, older than `measured_depth`, on depth whose measured pixels the hole filling moved.
+    pre_fields.setdefault("measured_depth", "smoothed")
     preprocess = PreprocessConfig.model_validate(pre_fields)
     scene_net = build_unet(network)
     missing, unexpected = scene_net.load_state_dict(scene_state, strict=False)

@@ -102,7 +102,11 @@ class PoseEstimator:
         self.instance_threshold = float(calibrated["threshold"]) if calibrated else 0.5
 
     def prepare(
-        self, frame: Frame, detections: Sequence[Detection] = (), rng: np.random.Generator | None = None
+        self,
+        frame: Frame,
+        detections: Sequence[Detection] = (),
+        rng: np.random.Generator | None = None,
+        objects: Sequence[int | str] | None = None,
     ) -> PreparedScene:
         """Hole-fill, back-project, sample V_S points and voxelise at the checkpoint's Q.
 
@@ -110,34 +114,52 @@ class PoseEstimator:
         also gets a crop as in training: the points within crop_factor x diameter of the median of
         the points inside its box, voxelised from the full-resolution cloud (or taken from the V_S
         sample when `preprocess.crop_resolution` is "sampled").
+
+        Args:
+            objects: the objects `solve` will be asked for (None: all, or not known). When each
+                of them has a full-resolution crop, the whole-scene sample is left out
+                (`has_whole` False): only the crops go through the network, and `solve` refuses
+                other objects.
         """
         start = time.perf_counter()
         pre = self.bundle.preprocess
         rng = rng if rng is not None else np.random.default_rng(self.cfg.seed)
+        # The crops draw from a child stream (spawning leaves `rng`'s draws as they were), so a
+        # crop is the same whether or not the whole scene is voxelised.
+        crop_rng = rng.spawn(1)[0]
         depth_mm = np.asarray(frame.depth, dtype=np.float32) * np.float32(frame.depth_scale)
         if pre.hole_filling:
-            depth_mm = fill_depth_holes(depth_mm, max_depth_mm=pre.max_depth_mm)
+            depth_mm = fill_depth_holes(depth_mm, max_depth_mm=pre.max_depth_mm, keep_measured=pre.measured_depth == "kept")
         cloud = backproject(depth_mm, frame.K, 1.0, frame.rgb)
         keep = cloud.points_mm[:, 2] <= pre.max_depth_mm
         points, colors, pixels = cloud.points_mm[keep], cloud.colors[keep], cloud.pixels[keep]
-        # Voxelise first, then sample voxels: V_S counts occupied voxels, as the network sees them.
-        vox = voxelize(points, pre.voxel_mm, mode="random", rng=rng)
-        sel = sample_indices(len(vox.representative), pre.scene_points, rng)
-        rep = vox.representative[sel]
+        crops: list[SceneCrop] = []
+        if pre.crop_factor is not None and pre.crop_resolution == "full":
+            # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
+            # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
+            crops = [c for det in detections if (c := self._crop(points, colors, pixels, None, det, crop_rng)) is not None]
+        wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
+        has_whole = not (wanted is not None and crops and wanted <= {c.object_id for c in crops})
+        if has_whole:
+            # Voxelise first, then sample voxels: V_S counts occupied voxels, as the network sees them.
+            vox = voxelize(points, pre.voxel_mm, mode="random", rng=rng)
+            sel = sample_indices(len(vox.representative), pre.scene_points, rng)
+            rep, whole_coords = vox.representative[sel], vox.coords[sel]
+        else:
+            rep, whole_coords = np.zeros(0, np.int64), np.zeros((0, 3), np.int32)
         prepared = PreparedScene(
             points_mm=points[rep],
             colors=colors[rep],
             pixels=pixels[rep],
-            coords=vox.coords[sel],
+            coords=whole_coords,
             depth_mm=depth_mm,
             K=np.asarray(frame.K, dtype=np.float64),
+            crops=crops,
+            has_whole=has_whole,
         )
-        if pre.crop_factor is not None:
-            # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
-            # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
-            source = (points, colors, pixels, None) if pre.crop_resolution == "full" else (
-                prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)
-            prepared.crops = [c for det in detections if (c := self._crop(*source, det, rng)) is not None]
+        if pre.crop_factor is not None and pre.crop_resolution == "sampled":
+            source = (prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)
+            prepared.crops = [c for det in detections if (c := self._crop(*source, det, crop_rng)) is not None]
         prepared.timings_ms["preprocess"] = (time.perf_counter() - start) * 1e3
         return prepared
 
@@ -170,23 +192,25 @@ class PoseEstimator:
         """ONE network pass for several prepared frames and their detection crops (each a cloud
         of the sparse batch); returns each frame's features on the device."""
         use_rgb = self.bundle.preprocess.use_rgb
-        coords, feats_in, owners = [], [], []
-        for i, scene in enumerate(scenes):
-            for cloud in [scene, *scene.crops]:
-                coords.append(cloud.coords)
-                feats_in.append(cloud.colors if use_rgb else np.ones((len(cloud.colors), 1), np.float32))
-                owners.append(i)
-        with torch.inference_mode():
-            feats = compute_features(
-                self.bundle.scene_net, coords, feats_in, self.bundle.device, autocast=self.bundle.device.type == "cuda"
-            )
-        if self.bundle.preprocess.normalize_features:
-            feats = [torch.nn.functional.normalize(f.float(), dim=1) for f in feats]
-        out: list[SceneFeatures] = []
-        for i in range(len(scenes)):
-            mine = [f for f, owner in zip(feats, owners) if owner == i]
-            out.append(SceneFeatures(whole=mine[0], crops=mine[1:]))
-        return out
+        clouds = [cloud for scene in scenes for cloud in [scene, *scene.crops] if len(cloud.coords)]
+        feats: list[torch.Tensor] = []
+        if clouds:
+            coords = [cloud.coords for cloud in clouds]
+            feats_in = [cloud.colors if use_rgb else np.ones((len(cloud.colors), 1), np.float32) for cloud in clouds]
+            with torch.inference_mode():
+                feats = compute_features(
+                    self.bundle.scene_net, coords, feats_in, self.bundle.device, autocast=self.bundle.device.type == "cuda"
+                )
+            if self.bundle.preprocess.normalize_features:
+                feats = [torch.nn.functional.normalize(f.float(), dim=1) for f in feats]
+        # Empty clouds (a scene prepared without its whole-scene sample) get (0, F) features.
+        by_cloud = {id(cloud): f for cloud, f in zip(clouds, feats)}
+        dim = next(iter(self.bundle.objects.values())).features.shape[1]
+        empty = torch.zeros((0, dim), device=self.bundle.device)
+        return [
+            SceneFeatures(whole=by_cloud.get(id(scene), empty), crops=[by_cloud.get(id(c), empty) for c in scene.crops])
+            for scene in scenes
+        ]
 
     def solve(
         self,
@@ -227,6 +251,11 @@ class PoseEstimator:
         boxes: dict[int, list[tuple[float, float, float, float]]] = {}
         for det in detections:
             boxes.setdefault(int(det.object_id), []).append(det.bbox)
+        if not scene.has_whole:
+            asked = {(int(d.object_id), tuple(d.bbox)) for d in detections}
+            uncropped = sorted({e.id for e in entries} - {c.object_id for c in scene.crops if (c.object_id, c.bbox) in asked})
+            if uncropped:
+                raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
         timings = {"registration": 0.0, "refine": 0.0}
         poses: list[PoseResult] = []
         not_found: list[int] = []
@@ -357,7 +386,7 @@ class PoseEstimator:
 
     def estimate(self, frame: Frame, **kwargs) -> EstimateResult:
         """prepare + scene_features + solve for one frame."""
-        scene = self.prepare(frame, kwargs.get("detections", ()))
+        scene = self.prepare(frame, kwargs.get("detections", ()), objects=kwargs.get("objects"))
         start = time.perf_counter()
         feats = self.scene_features([scene])[0]
         network_ms = (time.perf_counter() - start) * 1e3

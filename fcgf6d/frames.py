@@ -60,6 +60,7 @@ class PreparedScene:
     coords: (M, 3) int32 voxel coordinates.
     depth_mm: (H, W) float32 depth used for refinement and confidence (hole-filled if enabled).
     full_cloud_mm: (P, 3) float32 every depth pixel back-projected, made on first use by ICP.
+    has_whole: False when only the crops were prepared (M = 0): every requested object had one.
     """
 
     points_mm: np.ndarray
@@ -71,6 +72,12 @@ class PreparedScene:
     timings_ms: dict[str, float] = field(default_factory=dict)
     crops: list[SceneCrop] = field(default_factory=list)
     full_cloud_mm: np.ndarray | None = None
+    has_whole: bool = True
+
+    @property
+    def network_points(self) -> int:
+        """Points the scene network will see: the whole-scene sample plus every crop."""
+        return len(self.points_mm) + sum(len(c.points_mm) for c in self.crops)
 
 
 @dataclass(frozen=True)

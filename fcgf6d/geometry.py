@@ -117,6 +117,7 @@ def fill_depth_holes(
     max_depth_mm: float = 4000.0,
     extrapolate: bool = False,
     blur: Literal["bilateral", "gaussian", "none"] = "gaussian",
+    keep_measured: bool = True,
 ) -> np.ndarray:
     """Fill holes in a depth map with the fast morphological completion of Ku et al. (2018).
 
@@ -124,8 +125,13 @@ def fill_depth_holes(
     surface, as the original does. Steps: diamond dilation (5x5), closing (5x5), small hole fill
     (7x7 dilation applied only to empty pixels), optional extrapolation of the top rows and a large
     hole fill (31x31), a 5x5 median blur to remove outliers the dilations made, then a 5x5 Gaussian
-    (or bilateral) blur on the valid pixels. Pixels that had a measurement keep a value close to it;
-    pixels farther than `max_depth_mm` are treated as empty.
+    (or bilateral) blur on the valid pixels. Pixels farther than `max_depth_mm` are treated as empty.
+
+    The completion was made for sparse LiDAR. On dense noisy depth its dilations take the nearest
+    value around each pixel, so measured pixels would move toward the camera (by 5-20 mm on the
+    project's Kinect-like renders at 0.8-1.5 m) and a foreground object would spread over the
+    background around its silhouette. With `keep_measured` (the default), the completion only fills
+    the pixels that had no measurement; measured pixels keep their depth exactly.
 
     Args:
         depth_mm: (H, W) float32 (or any numeric) depth in mm; 0 = no measurement.
@@ -133,6 +139,8 @@ def fill_depth_holes(
         extrapolate: also fill the image's top rows and remaining large holes (31x31): off by
             default because it invents surface far from any measurement.
         blur: the final smoothing.
+        keep_measured: False returns the completion everywhere, measured pixels included (what
+            checkpoints with `measured_depth: smoothed` were trained and measured on).
     Returns:
         (H, W) float32 depth in mm, 0 where nothing could be filled.
     """
@@ -179,6 +187,8 @@ def fill_depth_holes(
     filled = np.where(inverted > 0.1, max_depth_mm - inverted, 0.0).astype(np.float32)
     # The Gaussian blur mixes in the zero border of holes: drop pixels pulled out of range.
     filled[(filled <= 0) | (filled > max_depth_mm)] = 0.0
+    if keep_measured:
+        filled[valid] = depth[valid]
     return filled
 
 

@@ -137,8 +137,8 @@ class Engine:
         if not np.any(request.frame.depth):
             # Nothing measured: every object is "not found"; the network has nothing to look at.
             return EstimateOutcome(model, [], objects, nothing)
-        scene = await self.run_cpu(model.estimator.prepare, request.frame, detections)
-        if len(scene.points_mm) < MIN_SCENE_POINTS:  # e.g. everything beyond max_depth_mm
+        scene = await self.run_cpu(model.estimator.prepare, request.frame, detections, objects=objects)
+        if scene.network_points < MIN_SCENE_POINTS:  # e.g. everything beyond max_depth_mm
             return EstimateOutcome(model, [], objects, {**nothing, "preprocess": scene.timings_ms.get("preprocess", 0.0)})
         if self._queue is None:
             raise not_ready("the engine is not running (starting or shutting down)")

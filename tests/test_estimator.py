@@ -214,3 +214,37 @@ def test_detection_crops_are_voxelised_from_the_full_resolution_cloud(scene) -> 
     poses, _, _ = full.solve(scene_full, feats, objects=[twice], detections=[det])
     assert len(poses) == 1
     assert _errors(poses, frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
+
+
+def test_a_frame_whose_objects_all_have_crops_sends_only_the_crops_through_the_network(scene) -> None:
+    """Told the objects `solve` will be asked for, `prepare` leaves out the whole-scene sample
+    when each has a crop: the crops (and so the poses) are the same as with it, the network sees
+    only them, and `solve` refuses an object it was not prepared for."""
+    frame, catalogue, twice = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
+    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
+    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    other = next(i for i in sorted(bundle.objects) if i != twice)
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    estimator = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000))
+
+    both = estimator.prepare(rgbd, [det])
+    crops_only = estimator.prepare(rgbd, [det], objects=[bundle.objects[twice].name])
+    assert both.has_whole and len(both.points_mm) > 1000
+    assert not crops_only.has_whole and crops_only.points_mm.shape == (0, 3) and crops_only.coords.shape == (0, 3)
+    (crop,), (crop_alone,) = both.crops, crops_only.crops
+    assert np.array_equal(crop.points_mm, crop_alone.points_mm) and np.array_equal(crop.coords, crop_alone.coords)
+    assert crops_only.network_points == len(crop.points_mm) < both.network_points
+    # An object without a box still needs the whole scene.
+    assert estimator.prepare(rgbd, [det], objects=[twice, other]).has_whole
+
+    feats_both = estimator.scene_features([both])[0]
+    feats_alone = estimator.scene_features([crops_only, both])[0]  # batched with another frame
+    assert feats_alone.whole.shape == (0, FEATURE_DIM)
+    torch.testing.assert_close(feats_alone.crops[0], feats_both.crops[0], atol=1e-5, rtol=1e-4)
+
+    feats_alone.crops = [oracle(crop_alone)]
+    poses, _, _ = estimator.solve(crops_only, feats_alone, objects=[twice], detections=[det])
+    assert len(poses) == 1 and _errors(poses, frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
+    with pytest.raises(ValueError, match=rf"objects \[{other}\] have no crop"):
+        estimator.solve(crops_only, feats_alone, objects=[twice, other], detections=[det])

@@ -56,6 +56,27 @@ def test_fill_depth_holes_keeps_empty_far_from_measurements() -> None:
     assert np.allclose(filled[10:-10, 5:30], 600.0, atol=1.0)
 
 
+def test_fill_depth_holes_leaves_measured_pixels_as_measured() -> None:
+    """On noisy depth (sigma 8 mm, as the renders at 1.5 m) the completion's dilations take the
+    nearest value around each pixel: measured pixels must not move, and a near object must not
+    spread over the measured background beside it; only the holes get values."""
+    rng = np.random.default_rng(0)
+    depth = (1500.0 + rng.normal(0.0, 8.0, size=(120, 160))).astype(np.float32)
+    depth[40:80, 40:80] = 900.0  # a near box in front of the plane
+    depth[60:64, 100:104] = 0.0  # a hole in the plane
+    measured = depth > 0
+    filled = fill_depth_holes(depth)
+    assert np.array_equal(filled[measured], depth[measured])
+    hole = filled[60:64, 100:104]
+    assert np.all(np.abs(hole - 1500.0) < 40.0), hole
+    # The completion alone moves the plane toward the camera and the box over its border.
+    smoothed = fill_depth_holes(depth, keep_measured=False)
+    plane = measured.copy()
+    plane[36:84, 36:84] = False
+    assert np.mean(smoothed[plane] - depth[plane]) < -4.0
+    assert np.all(smoothed[45:75, 38] < 1200.0)  # two pixels left of the box: pulled to its depth
+
+
 def test_voxelize_one_representative_per_voxel() -> None:
     points = np.array([[0.1, 0.1, 0.1], [0.9, 0.2, 0.3], [1.5, 0.0, 0.0], [-0.5, 0.0, 0.0]], np.float32)
     vox = voxelize(points, 1.0, mode="first")

@@ -106,7 +106,9 @@ def evaluate_bundle(
         frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
         boxes = [gt_box(inst.mask_visib) if prior == "gt" else None for inst in instances]
         start = time.perf_counter()
-        scene = estimator.prepare(frame, [Detection(i.obj_id, b) for i, b in zip(instances, boxes) if b])
+        scene = estimator.prepare(
+            frame, [Detection(i.obj_id, b) for i, b in zip(instances, boxes) if b], objects=[i.obj_id for i in instances]
+        )
         feats = estimator.scene_features([scene])[0]
         shared_ms = (time.perf_counter() - start) * 1e3
         crops = {(c.object_id, c.bbox): (c.points_mm, c.pixels, f) for c, f in zip(scene.crops, feats.crops)}

@@ -22,7 +22,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -41,6 +41,7 @@ __all__ = [
 ]
 
 FORMAT_VERSION = 1
+MeasuredDepth = Literal["kept", "smoothed"]
 
 
 @dataclass(frozen=True)
@@ -162,12 +163,20 @@ def read_meta(samples_dir: str | Path) -> dict[str, Any]:
     return meta
 
 
-def frame_from_bop(sample: Any, hole_filling: bool = True, max_depth_mm: float = 4000.0) -> FrameSample:
+def frame_from_bop(
+    sample: Any, hole_filling: bool = True, max_depth_mm: float = 4000.0, measured_depth: MeasuredDepth = "kept"
+) -> FrameSample:
     """Pre-process one BOP frame (a `training.bop.BopSample`): hole filling, back-projection and
-    a per-point instance label from each instance's visible mask."""
+    a per-point instance label from each instance's visible mask.
+
+    measured_depth: "kept" fills only the pixels without a measurement, as the estimator does for
+    checkpoints with that setting; "smoothed" lets the completion move measured pixels too (what
+    sample folders before this option held: their points sat 5-20 mm nearer the camera than the
+    ground-truth poses put the objects, and occluders spread over the masks' edges).
+    """
     depth = np.asarray(sample.depth_mm, np.float32)
     if hole_filling:
-        depth = fill_depth_holes(depth, max_depth_mm=max_depth_mm)
+        depth = fill_depth_holes(depth, max_depth_mm=max_depth_mm, keep_measured=measured_depth == "kept")
     cloud = backproject(depth, sample.K, 1.0, sample.rgb)
     keep = cloud.points_mm[:, 2] <= max_depth_mm
     points, colors, pixels = cloud.points_mm[keep], cloud.colors[keep], cloud.pixels[keep]
@@ -213,6 +222,7 @@ def convert_split(
     max_depth_mm: float = 4000.0,
     max_frames: int | None = None,
     progress: bool = False,
+    measured_depth: MeasuredDepth = "kept",
 ) -> Path:
     """Convert a BOP split (as read by `training.bop.BopSplit`) into a samples folder.
 
@@ -222,6 +232,15 @@ def convert_split(
     from training.bop import BopSplit
 
     out = Path(out_dir)
+    if (out / "meta.json").is_file():
+        # Resuming keeps the frames written so far: they must have been made the same way.
+        before = json.loads((out / "meta.json").read_text())
+        made = (before.get("hole_filling"), before.get("measured_depth", "smoothed"))
+        if made != (hole_filling, measured_depth):
+            raise ValueError(
+                f"{out} holds frames made with hole_filling={made[0]}, measured_depth={made[1]!r}; "
+                f"asked for hole_filling={hole_filling}, measured_depth={measured_depth!r}: write to a new folder"
+            )
     (out / "frames").mkdir(parents=True, exist_ok=True)
     write_objects(out, object_pools(models_dir, pool_points, seed))
     reader = BopSplit(split_dir)
@@ -238,7 +257,7 @@ def convert_split(
         if path.is_file():
             frame = load_frame(path)
         else:
-            frame = frame_from_bop(sample, hole_filling, max_depth_mm)
+            frame = frame_from_bop(sample, hole_filling, max_depth_mm, measured_depth)
             write_frame(path, frame)
         counts = np.bincount(frame.labels[frame.labels >= 0].astype(np.int64), minlength=len(frame.obj_ids))
         frames.append(
@@ -259,6 +278,7 @@ def convert_split(
         "pool_points": pool_points,
         "seed": seed,
         "hole_filling": hole_filling,
+        "measured_depth": measured_depth,
         "max_depth_mm": max_depth_mm,
         "frames": frames,
     }
@@ -277,10 +297,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-depth-mm", type=float, default=4000.0)
     parser.add_argument("--no-hole-filling", action="store_true")
+    parser.add_argument("--smoothed-depth", action="store_true",
+                        help="let hole filling move measured pixels too (how sample folders were made before)")
     parser.add_argument("--max-frames", type=int, default=None)
     args = parser.parse_args(argv)
     out = convert_split(args.split, args.out, args.models, args.pool_points, args.seed,
-                        not args.no_hole_filling, args.max_depth_mm, args.max_frames, progress=True)
+                        not args.no_hole_filling, args.max_depth_mm, args.max_frames, progress=True,
+                        measured_depth="smoothed" if args.smoothed_depth else "kept")
     meta = read_meta(out)
     n_inst = sum(len(f["instances"]) for f in meta["frames"])
     print(f"{out}: {len(meta['frames'])} frames, {n_inst} instances")
