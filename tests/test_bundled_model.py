@@ -69,7 +69,8 @@ def test_bundled_model_finds_poses_on_fresh_renders(bundle) -> None:
                 if mode == "full":
                     confidences.append((poses[0].confidence, err < 0.1 * entry.diameter_mm))
     rate = {mode: float(np.mean(s)) for mode, s in successes.items()}
-    # Measured 0.81 (full) and 0.61 (sampled) on these 31 instances; random features give ~0.
+    # Measured 0.90 (full) and 0.65 (sampled) on these 31 instances with lmo@6 (lmo@5: 0.81 and
+    # 0.61); random features give ~0.
     assert len(successes["full"]) >= 25 and rate["full"] >= MIN_SUCCESS, rate
     assert rate["full"] > rate["sampled"], rate
     good = [c for c, ok in confidences if ok]
@@ -78,17 +79,21 @@ def test_bundled_model_finds_poses_on_fresh_renders(bundle) -> None:
         assert np.mean(good) > np.mean(bad), "the confidence ranks correct poses above wrong ones"
 
 
-MIN_SUCCESS = 0.65
+MIN_SUCCESS = 0.75  # production; a regression of about 5 of the 31 instances fails
 
 
-def test_older_versions_keep_the_crops_their_metrics_were_measured_on(bundle) -> None:
+def test_older_versions_keep_the_preprocessing_their_metrics_were_measured_on(bundle) -> None:
     """Manifests written before `crop_resolution` existed (lmo@1-4) serve crops of the frame's
-    V_S sample, as their recorded metrics and calibration were measured; production says "full"."""
+    V_S sample, and those before `measured_depth` (lmo@1-5) the smoothed depth, as their recorded
+    metrics and calibration were measured; production says "full" and "kept"."""
     store = ModelStore(default_root())
     assert "crop_resolution" not in store.verify("lmo@4")["preprocess"]
     assert load_bundle_from_store(store, "lmo@4", "cpu").preprocess.crop_resolution == "sampled"
-    assert store.verify(REF)["preprocess"]["crop_resolution"] == "full"
-    assert bundle.preprocess.crop_resolution == "full"
+    assert "measured_depth" not in store.verify("lmo@5")["preprocess"]
+    old = load_bundle_from_store(store, "lmo@5", "cpu").preprocess
+    assert (old.crop_resolution, old.measured_depth) == ("full", "smoothed")
+    assert store.verify(REF)["preprocess"]["measured_depth"] == "kept"
+    assert (bundle.preprocess.crop_resolution, bundle.preprocess.measured_depth) == ("full", "kept")
 
 
 def test_calibration_counts_absent_objects_as_negatives(bundle, tmp_path) -> None:
