@@ -252,8 +252,7 @@ class PoseEstimator:
         for det in detections:
             boxes.setdefault(int(det.object_id), []).append(det.bbox)
         if not scene.has_whole:
-            asked = {(int(d.object_id), tuple(d.bbox)) for d in detections}
-            uncropped = sorted({e.id for e in entries} - {c.object_id for c in scene.crops if (c.object_id, c.bbox) in asked})
+            uncropped = [e.id for e in entries if not _crops_of(scene, e.id, boxes.get(e.id))]
             if uncropped:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
         timings = {"registration": 0.0, "refine": 0.0}
@@ -275,8 +274,7 @@ class PoseEstimator:
         """(scene points (C, 3) mm, their features (C, F)) to match the object against: the in-box
         points of its detection crops when the checkpoint uses crops, else the whole scene's points
         inside its boxes (or all of them)."""
-        wanted = {tuple(b) for b in boxes or ()}
-        crops = [(c, f) for c, f in zip(scene.crops, scene_feats.crops) if c.object_id == entry.id and c.bbox in wanted]
+        crops = [(scene.crops[i], scene_feats.crops[i]) for i in _crops_of(scene, entry.id, boxes)]
         if crops:
             return [(c.points_mm[c.in_box], f[torch.as_tensor(np.flatnonzero(c.in_box), device=f.device)]) for c, f in crops]
         rows = np.arange(len(scene.points_mm)) if not boxes else np.flatnonzero(points_in_boxes(scene.pixels, boxes))
@@ -394,6 +392,12 @@ class PoseEstimator:
         timings = {"preprocess": scene.timings_ms["preprocess"], "network": network_ms, **timings}
         timings["total"] = sum(timings.values())
         return EstimateResult(poses=poses, not_found=not_found, timings_ms=timings)
+
+
+def _crops_of(scene: PreparedScene, object_id: int, boxes: Sequence[tuple[float, float, float, float]] | None) -> list[int]:
+    """Indices into `scene.crops` of the crops made for `object_id` from one of `boxes`."""
+    wanted = {tuple(b) for b in boxes or ()}
+    return [i for i, c in enumerate(scene.crops) if c.object_id == object_id and c.bbox in wanted]
 
 
 def _points_near(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:
