@@ -47,15 +47,19 @@ STAGES = ("decode", "preprocess", "network", "registration", "total")
 RenderedFrame = tuple[bytes, bytes, np.ndarray, list[Detection]]
 
 
-def render_frames(models_dir: Path, count: int, seed: int, size: tuple[int, int]) -> list[RenderedFrame]:
+def render_frames(
+    models_dir: Path, count: int, seed: int, size: tuple[int, int], scene_objects: int | None = None
+) -> list[RenderedFrame]:
     """`count` rendered frames as (rgb PNG, depth PNG, K (3, 3), ground-truth visible boxes of the
-    instances with visib_fract >= 0.1), as a client with a detector would send them."""
+    instances with visib_fract >= 0.1), as a client with a detector would send them.
+    scene_objects: objects placed per frame (None: the renderer's default range)."""
     from fcgf6d.objects import LMO_NAMES, load_catalogue
-    from training.synth.config import CameraConfig, SynthConfig
+    from training.synth.config import CameraConfig, LayoutConfig, SynthConfig
     from training.synth.writer import render_scene
 
     catalogue = load_catalogue(models_dir, names=LMO_NAMES)
-    cfg = SynthConfig(camera=CameraConfig().scaled(*size), frames_per_scene=1)
+    layout = LayoutConfig() if scene_objects is None else LayoutConfig(objects_per_scene=(scene_objects, scene_objects))
+    cfg = SynthConfig(camera=CameraConfig().scaled(*size), frames_per_scene=1, layout=layout)
     frames = []
     for scene_id in range(count):
         (frame,) = render_scene(catalogue, cfg, seed, scene_id, nthreads=1)
@@ -118,10 +122,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scene-points", default="20000,50000", help="comma list of V_S")
     parser.add_argument("--frames", type=int, default=2)
     parser.add_argument("--size", default="640x480")
+    parser.add_argument("--scene-objects", type=int, default=None,
+                        help="objects placed in each rendered frame (default: the renderer's 3-8; 8 gives --prior gt 8 boxes to send)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per frame (after one warm-up)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--ransac-iterations", type=int, default=None)
     parser.add_argument("--hypotheses", type=int, default=None, help="verified RANSAC poses (default: the checkpoint's)")
+    parser.add_argument("--solve-threads", type=int, default=None, help="objects solved at once (default: the estimator's)")
     parser.add_argument("--prior", choices=["none", "gt"], default="none", help="gt: send the ground-truth boxes")
     parser.add_argument("--whole-scene", choices=["auto", "always"], default="auto",
                         help="auto: as the service, only the crops go through the network when every object asked for "
@@ -142,9 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                 store.resolve(ref)
             except ModelStoreError as exc:
                 parser.error(f"{exc}; pass --model-store / --model, or --random-weights ARCH to bench random weights")
-        overrides = {"ransac_iterations": args.ransac_iterations, "hypotheses": args.hypotheses}
+        overrides = {"ransac_iterations": args.ransac_iterations, "hypotheses": args.hypotheses, "solve_threads": args.solve_threads}
         cfg = EstimatorConfig(**{k: v for k, v in overrides.items() if v is not None})
-        frames = render_frames(args.models_dir, args.frames, seed=11, size=(width, height))
+        frames = render_frames(args.models_dir, args.frames, seed=11, size=(width, height), scene_objects=args.scene_objects)
         rows, records = [], []
         for device in devices:
             loaded = load_model(store, store.resolve(ref), ref, torch.device(device), cfg, warmup=True)
@@ -167,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
                     row = {"device": device, "prior": args.prior, "whole": args.whole_scene, "objects": len(objects), "V_S": n_points,
                            "points_seen": int(statistics.median(r["scene_points"] for r in runs))}
                     params = {"model": f"{loaded.name}@{loaded.version}", "device": device, "prior": args.prior, "objects": len(objects),
-                              "whole_scene": args.whole_scene, "scene_points": n_points, "size": args.size, "threads": torch.get_num_threads()}
+                              "whole_scene": args.whole_scene, "scene_points": n_points, "size": args.size, "threads": torch.get_num_threads(),
+                              "solve_threads": estimator.cfg.solve_threads}
                     for stage in STAGES:
                         values = sorted(r[stage] for r in runs)
                         row[f"{stage}_ms"] = statistics.median(values)

@@ -8,14 +8,15 @@ The types they pass around live in `fcgf6d.frames` (re-exported here).
 from __future__ import annotations
 
 import time
-from typing import Literal, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Sequence
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry
+from fcgf6d.estimator_config import EstimatorConfig
 from fcgf6d.features import compute_features
 from fcgf6d.frames import (
     Detection,
@@ -51,35 +52,6 @@ __all__ = [
     "points_in_boxes",
     "SceneFeatures",
 ]
-
-
-class EstimatorConfig(BaseModel):
-    """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    registration_backend: str = Field("torch", pattern="^(torch|open3d)$")
-    ransac_iterations: int = Field(10_000, ge=10)
-    inlier_voxels: float = Field(2.0, gt=0, description="RANSAC inlier distance in voxels")
-    matching_budget_mb: float = Field(64.0, gt=0)
-    # 1 = mutual nearest neighbours (the paper); k > 1 keeps each object point's k nearest scene
-    # points (for weaker features: k = 8 doubled ADD(S)-0.1d of the CPU demo model on its
-    # calibration renders, so its checkpoint records it, see PoseEstimator).
-    matching_top_k: int = Field(1, ge=1)
-    # > 1: RANSAC keeps this many distinct poses and the one of highest confidence (visible-surface
-    # agreement with the depth, inliers, residuals) wins; 1 = the pose with most inliers (paper).
-    hypotheses: int = Field(1, ge=1, le=64)
-    # With refine: ICP on this many of the most confident candidates, then the best refined one
-    # wins. All of them by default: on the held-out split ICP on all 8 gave 0.39 ADD(S)-0.1d
-    # against 0.37 unrefined at 3x the time, while ICP on the top 1-4 gained nothing.
-    refine_hypotheses: int = Field(64, ge=1, le=64)
-    # "compatible": RANSAC draws distance-compatible triples (fcgf6d.registration.sampling);
-    # with top-8 matching in crops it lifted ADD(S)-0.1d on the calibration split from 0.37 to
-    # 0.46-0.50 (lmo@2 networks, GT boxes, three RANSAC seeds).
-    sampling: Literal["uniform", "compatible"] = "uniform"
-    icp_iterations: int = Field(30, ge=1)
-    icp_distance_voxels: float = Field(2.0, gt=0)
-    seed: int = 0
 
 
 class PoseEstimator:
@@ -255,11 +227,22 @@ class PoseEstimator:
             uncropped = [e.id for e in entries if not _crops_of(scene, e.id, boxes.get(e.id))]
             if uncropped:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
-        timings = {"registration": 0.0, "refine": 0.0}
+
+        def solve_one(entry: ObjectEntry) -> tuple[list[PoseResult], dict[str, float]]:
+            own = {"registration": 0.0, "refine": 0.0}
+            return self._solve_object(scene, scene_feats, entry, boxes.get(entry.id), max_instances, min_confidence, refine, own), own
+
+        workers = min(self.cfg.solve_threads, len(entries))
+        if workers > 1:  # each object's search is independent and seeded alike: same poses either way
+            with ThreadPoolExecutor(workers, thread_name_prefix="pose-solve") as pool:
+                outcomes = list(pool.map(solve_one, entries))
+        else:
+            outcomes = [solve_one(entry) for entry in entries]
+        timings = {"registration": 0.0, "refine": 0.0}  # summed over objects (threads overlap)
         poses: list[PoseResult] = []
         not_found: list[int] = []
-        for entry in entries:
-            found = self._solve_object(scene, scene_feats, entry, boxes.get(entry.id), max_instances, min_confidence, refine, timings)
+        for entry, (found, own) in zip(entries, outcomes):
+            timings = {stage: timings[stage] + own[stage] for stage in timings}
             if found:
                 poses.extend(found)
             else:

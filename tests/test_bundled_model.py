@@ -117,3 +117,32 @@ def test_calibration_counts_absent_objects_as_negatives(bundle, tmp_path) -> Non
     without = calibrate_confidence(bundle, tmp_path / "split", prior="gt", absent_negatives=False)["calibration"]
     assert without["absent_object_negatives"] == 0
     assert without["samples"] == calibration["samples"] - len(absent)
+
+
+def test_evaluate_cli_applies_estimator_overrides_and_refuses_bad_ones(tmp_path, capsys) -> None:
+    """`python -m training.evaluate --estimator JSON` runs with the settings given over the
+    checkpoint's tuned ones (its records say so); a malformed or unknown setting exits with a
+    usage error before anything is loaded."""
+    import json
+
+    from training.evaluate import main
+    from training.synth.config import SynthConfig
+    from training.synth.writer import render_split
+
+    cfg = SynthConfig.model_validate({"frames_per_scene": 1})
+    cfg = SynthConfig.model_validate({**cfg.model_dump(), "camera": cfg.camera.scaled(320, 240).model_dump()})
+    render_split(LMO_MODELS, tmp_path / "split", scenes=1, seed=FRESH_SEED + 1, cfg=cfg, object_ids=[5, 8, 9],
+                 workers=1, progress=False)
+    out = tmp_path / "eval.json"
+    assert main(["--model", REF, "--split", str(tmp_path / "split"), "--prior", "gt", "--threads", "1",
+                 "--estimator", '{"ransac_iterations": 400, "hypotheses": 2}', "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    tuned = ModelStore(default_root()).read_manifest(REF)["estimator"]
+    assert report["estimator"] == {**report["estimator"], **tuned, "ransac_iterations": 400, "hypotheses": 2}
+    assert report["rows"][-1]["object"] == "mean" and len(report["records"]) >= 2
+    assert "| mean |" in capsys.readouterr().out
+    for bad, message in [("[1]", "not a JSON object"), ("{bad", "Expecting"), ('{"ransac_iters": 5}', "ransac_iters")]:
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--model", REF, "--split", str(tmp_path / "split"), "--estimator", bad])
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err

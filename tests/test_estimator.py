@@ -157,6 +157,29 @@ def test_verifying_several_hypotheses_never_lowers_the_confidence(scene) -> None
     assert np.mean([e < 0.1 * bundle.objects[p.object_id].diameter_mm for e, p in zip(errors, verified)]) >= 0.75
 
 
+def test_objects_solved_in_threads_give_the_serial_answer(scene) -> None:
+    """solve_threads=3 searches the objects concurrently: the same poses (to the rounding of
+    multi-threaded reductions), confidences and not-found list as one thread, in the same order,
+    and every stage timing still reported."""
+    frame, catalogue, twice = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
+    serial = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=2000, hypotheses=4))
+    threaded = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=2000, hypotheses=4, solve_threads=3))
+    prepared = serial.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
+    feats = oracle(prepared, hide={catalogue[0].id})  # one object reads as absent
+    ids = [obj.id for obj in catalogue]
+    expected = serial.solve(prepared, feats, objects=ids, max_instances=2, min_confidence=0.3, refine=True)
+    got = threaded.solve(prepared, feats, objects=ids, max_instances=2, min_confidence=0.3, refine=True)
+    assert len(expected[0]) >= 3
+    assert [(p.object_id, p.instance) for p in got[0]] == [(p.object_id, p.instance) for p in expected[0]]
+    for a, b in zip(expected[0], got[0]):
+        np.testing.assert_allclose(a.R, b.R, atol=1e-9)
+        np.testing.assert_allclose(a.t, b.t, atol=1e-6)
+        assert a.confidence == pytest.approx(b.confidence, abs=1e-9)
+    assert got[1] == expected[1]
+    assert set(got[2]) == {"registration", "refine"} and got[2]["registration"] > 0
+
+
 def test_unknown_object_and_bad_arguments_raise(scene) -> None:
     frame, catalogue, _ = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(3))

@@ -18,6 +18,7 @@ from fcgf6d.registration import (
     kabsch,
     point_spacing_mm,
     refine_icp,
+    refit_batch,
     refit_on_inliers,
     register,
     register_hypotheses,
@@ -26,12 +27,11 @@ from fcgf6d.registration import (
 )
 from fcgf6d.registration.ransac_torch import (
     _distinct,
-    _hypothesis_coefficients,
     _inlier_counts,
-    _residual_features,
     _truncated_costs,
     ransac_torch,
 )
+from fcgf6d.registration.residuals import hypothesis_coefficients, residual_features, weighted_moments
 from fcgf6d.registration.sampling import compatible_triples
 from paths import LMO_MODELS
 
@@ -159,9 +159,12 @@ def test_hypotheses_keep_a_runner_up_that_the_depth_image_prefers(ape_points, po
     assert _rotation_deg(found[0].R, R_wrong) < 1.0 and found[0].inlier_count >= 240
     true_hits = [i for i, r in enumerate(found) if _rotation_deg(r.R, R) < 1.0 and np.linalg.norm(r.t - t) < 1.0]
     assert len(true_hits) == 1 and 140 <= found[true_hits[0]].inlier_count <= 160
-    # The first one is what register() returns, identical to a one-hypothesis search.
+    # The first one is what register() returns, a one-hypothesis search (to rounding: the
+    # refits run batched, and a GEMM's rounding depends on the batch size).
     single = register(src, dst, pairs, cfg)
-    assert np.array_equal(single.R, found[0].R) and single.inlier_count == found[0].inlier_count
+    np.testing.assert_allclose(single.R, found[0].R, atol=1e-12)
+    np.testing.assert_allclose(single.t, found[0].t, atol=1e-9)
+    assert single.inlier_count == found[0].inlier_count
     assert len(register_hypotheses(src, dst, pairs, cfg.model_copy(update={"hypotheses": 1}))) == 1
     # Distinct: no two returned poses move the object points by less than the inlier distance.
     for i, a in enumerate(found):
@@ -253,11 +256,11 @@ def test_inlier_counts_by_matrix_product_match_direct() -> None:
     rot = torch.from_numpy(Rotation.from_rotvec(np.random.default_rng(0).normal(0, 0.02, (64, 3))).as_matrix()).float()
     trans = torch.randn(64, 3, generator=g)
     buffer = torch.empty(7 * 300)
-    counts = _inlier_counts(_hypothesis_coefficients(rot, trans), _residual_features(src, dst), 16.0, 7, buffer)
+    counts = _inlier_counts(hypothesis_coefficients(rot, trans), residual_features(src, dst), 16.0, 7, buffer)
     direct = ((src @ rot.transpose(1, 2) + trans[:, None] - dst).square().sum(2) < 16.0).sum(1)
     assert (counts - direct).abs().max() <= 1  # float32 rounding may flip a residual at 4 mm
     assert (counts == direct).float().mean() > 0.9 and direct.max() > 50
-    costs = _truncated_costs(_hypothesis_coefficients(rot, trans), _residual_features(src, dst), 16.0, 5, buffer)
+    costs = _truncated_costs(hypothesis_coefficients(rot, trans), residual_features(src, dst), 16.0, 5, buffer)
     direct_costs = (src @ rot.transpose(1, 2) + trans[:, None] - dst).square().sum(2).clamp(max=16.0).sum(1)
     torch.testing.assert_close(costs, direct_costs, rtol=1e-4, atol=0.5)
 
@@ -273,6 +276,45 @@ def test_refit_corrects_a_hypothesis_off_by_degrees(ape_points, pose) -> None:
     rot, trans, inlier = refit_on_inliers(s, d, off, t, 4.0, iterations=5)
     assert _rotation_deg(rot, R) < 0.1 and np.linalg.norm(trans - t) < 0.2
     assert inlier.sum() >= 175
+
+
+def test_refit_batch_refits_each_pose_as_if_alone(ape_points, pose) -> None:
+    # A batch of starts (near the truth, degrees off, a pose with too few inliers) gives each pose
+    # what refitting it alone gives: no pose's inliers leak into another's solve.
+    src, _ = ape_points
+    R, t = pose
+    dst, pairs, _ = _correspondences(src, R, t, 400, 0.5, 0.5, seed=9)
+    s, d = src[pairs[:, 0]], dst[pairs[:, 1]]
+    tilts = [0.5, 2.0, -3.0, 40.0]
+    rots = np.stack([Rotation.from_rotvec([0.0, np.radians(a), 0.0]).as_matrix() @ R for a in tilts])
+    transs = np.stack([t, t + [1.0, 0.0, 0.0], t, t + [0.0, 80.0, 0.0]])
+    rot_b, trans_b, inlier_b = refit_batch(s, d, rots, transs, 4.0, iterations=5)
+    assert rot_b.shape == (4, 3, 3) and trans_b.shape == (4, 3) and inlier_b.shape == (4, 400)
+    for i in range(4):
+        rot_1, trans_1, inlier_1 = refit_batch(s, d, rots[i : i + 1], transs[i : i + 1], 4.0, iterations=5)
+        np.testing.assert_allclose(rot_b[i], rot_1[0], atol=1e-12)
+        np.testing.assert_allclose(trans_b[i], trans_1[0], atol=1e-9)
+        assert (inlier_b[i] == inlier_1[0]).all()
+    for i in range(3):  # the near starts converge onto the truth, with the correct pairs as inliers
+        assert _rotation_deg(rot_b[i], R) < 0.2 and np.linalg.norm(trans_b[i] - t) < 0.5
+        assert inlier_b[i, :200].mean() > 0.95
+    # The far start has (almost) no inliers: it is returned as it came.
+    assert inlier_b[3].sum() < 3
+    np.testing.assert_allclose(rot_b[3], rots[3], atol=1e-12)
+    np.testing.assert_allclose(trans_b[3], transs[3], atol=1e-9)
+    with pytest.raises(ValueError, match=r"\(B, 3, 3\)"):
+        refit_batch(s, d, rots[0], transs[0], 4.0, iterations=5)
+
+
+def test_weighted_moments_match_direct_sums() -> None:
+    g = torch.Generator().manual_seed(1)
+    src, dst = torch.randn(50, 3, generator=g, dtype=torch.float64), torch.randn(50, 3, generator=g, dtype=torch.float64)
+    weights = (torch.rand(4, 50, generator=g, dtype=torch.float64) > 0.5).to(torch.float64)
+    n, sum_src, sum_dst, sum_src_dst = weighted_moments(weights, residual_features(src, dst))
+    torch.testing.assert_close(n, weights.sum(1))
+    torch.testing.assert_close(sum_src, weights @ src)
+    torch.testing.assert_close(sum_dst, weights @ dst)
+    torch.testing.assert_close(sum_src_dst, torch.einsum("bk,ki,kj->bij", weights, src, dst))
 
 
 def test_ransac_torch_without_valid_hypothesis() -> None:

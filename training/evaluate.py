@@ -56,9 +56,10 @@ class EvalReport:
     rows: list[dict[str, Any]]
     records: list[PoseRecord]
     summary: dict[str, float] = field(default_factory=dict)
+    estimator: dict[str, Any] = field(default_factory=dict)  # the settings the estimator ran with
 
     def to_json(self) -> dict[str, Any]:
-        return {"summary": self.summary, "rows": self.rows, "records": [asdict(r) for r in self.records]}
+        return {"summary": self.summary, "estimator": self.estimator, "rows": self.rows, "records": [asdict(r) for r in self.records]}
 
 
 def gt_box(mask: np.ndarray) -> tuple[float, float, float, float] | None:
@@ -140,7 +141,9 @@ def evaluate_bundle(
                 list(pose.evidence) if pose else [],
             )
             records.append(rec)
-    return summarise(bundle, records, fmr_tau2)
+    report = summarise(bundle, records, fmr_tau2)
+    report.estimator = estimator.cfg.model_dump(mode="json")
+    return report
 
 
 def score_instance(
@@ -213,12 +216,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--refine", action="store_true", help="ICP refinement on the full-resolution depth")
     parser.add_argument("--json", default=None, help="write the table and per-pose records here")
+    parser.add_argument("--estimator", default="{}",
+                        help='estimator settings over the checkpoint\'s tuned ones, JSON, e.g. \'{"ransac_iterations": 3000}\'')
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = parser.parse_args(argv)
+    try:
+        overrides = json.loads(args.estimator)
+        if not isinstance(overrides, dict):
+            raise ValueError("not a JSON object")
+        if args.backend:
+            overrides["registration_backend"] = args.backend
+        cfg = EstimatorConfig.model_validate(overrides) if overrides else None
+    except ValueError as exc:  # json.JSONDecodeError and pydantic.ValidationError are ValueErrors
+        parser.error(f"--estimator: {exc}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     store = ModelStore(args.store or default_root())
     bundle = load_bundle_from_store(store, args.model, args.device)
     report = evaluate_bundle(
-        bundle, args.split, EstimatorConfig(registration_backend=args.backend) if args.backend else None, prior=args.prior,
-        max_frames=args.max_frames, progress=True, refine=args.refine,
+        bundle, args.split, cfg, prior=args.prior, max_frames=args.max_frames, progress=True, refine=args.refine,
     )
     print(format_table(report.rows, fmt="markdown"))
     if args.json:

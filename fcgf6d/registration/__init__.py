@@ -21,7 +21,7 @@ from .evidence import (
 )
 from .icp import IcpResult, refine_icp
 from .kabsch import kabsch
-from .register import refit_on_inliers, register, register_hypotheses
+from .register import refit_batch, refit_on_inliers, register, register_hypotheses
 
 __all__ = [
     "FEATURE_NAMES",
@@ -37,6 +37,7 @@ __all__ = [
     "point_spacing_mm",
     "pose_evidence",
     "refine_icp",
+    "refit_batch",
     "refit_on_inliers",
     "register",
     "register_hypotheses",

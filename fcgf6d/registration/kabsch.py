@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["kabsch", "det3"]
+__all__ = ["kabsch", "det3", "rotation_from_covariance"]
 
 
 def det3(m: torch.Tensor) -> torch.Tensor:
@@ -47,11 +47,19 @@ def kabsch(
     dst_c = dst - mu_dst.unsqueeze(1)
     if w is not None:
         src_c = src_c * w.unsqueeze(-1)
-    cov = src_c.transpose(1, 2) @ dst_c  # (B, 3, 3) = sum_i src_i dst_i^T
-    u, _, vh = torch.linalg.svd(cov)
-    v = vh.transpose(1, 2)
-    sign = torch.where(det3(v @ u.transpose(1, 2)) < 0, -1.0, 1.0).to(src.dtype)
-    v = torch.cat([v[..., :2], v[..., 2:] * sign.view(-1, 1, 1)], dim=-1)
-    rot = v @ u.transpose(1, 2)
+    rot = rotation_from_covariance(src_c.transpose(1, 2) @ dst_c)
     trans = mu_dst - (rot @ mu_src.unsqueeze(-1)).squeeze(-1)
     return rot, trans
+
+
+def rotation_from_covariance(cov: torch.Tensor) -> torch.Tensor:
+    """Kabsch's rotation (B, 3, 3) from the cross-covariances ``cov = sum_i w_i src_i dst_i^T``
+    (B, 3, 3) of centred points: proper (det +1; a reflection is fixed by flipping the axis of
+    the smallest singular value)."""
+    if cov.ndim != 3 or cov.shape[1:] != (3, 3):
+        raise ValueError(f"cov must be (B, 3, 3), got {tuple(cov.shape)}")
+    u, _, vh = torch.linalg.svd(cov)
+    v = vh.transpose(1, 2)
+    sign = torch.where(det3(v @ u.transpose(1, 2)) < 0, -1.0, 1.0).to(cov.dtype)
+    v = torch.cat([v[..., :2], v[..., 2:] * sign.view(-1, 1, 1)], dim=-1)
+    return v @ u.transpose(1, 2)

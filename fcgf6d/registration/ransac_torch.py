@@ -11,13 +11,12 @@ One batch of B hypotheses costs a handful of tensor operations:
    (compatible triples passed an absolute version of this test while being drawn);
 3. batched Kabsch (SVD of (B', 3, 3)) on the survivors, then reject those whose own three points
    do not land within the inlier distance (Open3D's ``CorrespondenceCheckerBasedOnDistance``);
-4. score all survivors over all K correspondences with one matrix product. The squared residual
-   ``||R s + t - d||^2`` expands to a dot product of a 17-vector of the hypothesis with a
-   17-vector of the correspondence, so the (B', K) residuals are a single ``(B', 17) @ (17, K)``
-   product, chunked to a memory budget, with no (B', K, 3) temporary. The score is MSAC's
-   truncated quadratic ``sum_k min(r_k^2, d^2)``: an inlier count that also prefers the more
-   accurate of two hypotheses with the same inliers (a plain count picked 3-point fits up to
-   3 degrees off whose inliers still all lay within 4 mm).
+4. score all survivors over all K correspondences with one matrix product
+   (``fcgf6d.registration.residuals``: the (B', K) squared residuals are a single
+   ``(B', 17) @ (17, K)`` product), chunked to a memory budget, with no (B', K, 3)
+   temporary. The score is MSAC's truncated quadratic ``sum_k min(r_k^2, d^2)``: an inlier
+   count that also prefers the more accurate of two hypotheses with the same inliers (a plain
+   count picked 3-point fits up to 3 degrees off whose inliers still all lay within 4 mm).
 
 Batches start at 256 hypotheses and double up to ``batch_size``; the search stops by Open3D's
 rule after ``log(1 - confidence) / log(1 - w^3)`` hypotheses for the best inlier ratio w so far,
@@ -40,6 +39,7 @@ import torch
 
 from .config import RegistrationConfig
 from .kabsch import kabsch
+from .residuals import hypothesis_coefficients, residual_features
 from .sampling import compatible_triples
 
 __all__ = ["TorchRansacResult", "ransac_torch", "required_iterations"]
@@ -79,26 +79,6 @@ def required_iterations(inlier_ratio: float, confidence: float, sample_size: int
     if p_good <= 0.0:
         return math.inf
     return math.log(1.0 - confidence) / math.log1p(-p_good)
-
-
-def _residual_features(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
-    """(17, K) per-correspondence vectors f_k such that ``||R s_k + t - d_k||^2 = c(R, t) . f_k``.
-
-    ``||R s + t - d||^2 = |t|^2 + (|s|^2 + |d|^2) - 2 t.d + 2 (R^T t).s - 2 <R, d s^T>``.
-    """
-    ones = torch.ones_like(src[:, :1])
-    sq = (src * src).sum(1, keepdim=True) + (dst * dst).sum(1, keepdim=True)
-    outer = (dst.unsqueeze(2) * src.unsqueeze(1)).reshape(-1, 9)  # row-major d_i s_j
-    return torch.cat([ones, sq, dst, src, outer], dim=1).t().contiguous()
-
-
-def _hypothesis_coefficients(rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
-    """(B, 17) vectors c(R, t) matching ``_residual_features``."""
-    t_sq = (trans * trans).sum(1, keepdim=True)
-    rt_t = (rot.transpose(1, 2) @ trans.unsqueeze(-1)).squeeze(-1)
-    return torch.cat(
-        [t_sq, torch.ones_like(t_sq), -2.0 * trans, 2.0 * rt_t, -2.0 * rot.reshape(-1, 9)], dim=1
-    )
 
 
 def _squared_residuals(coeffs: torch.Tensor, features: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -182,7 +162,7 @@ def ransac_torch(
     # from the camera; their squares would swamp a 4 mm threshold).
     mu_src, mu_dst = src.mean(0), dst.mean(0)
     src_c, dst_c = src - mu_src, dst - mu_dst
-    features = _residual_features(src_c, dst_c)
+    features = residual_features(src_c, dst_c)
     thr = cfg.inlier_distance_mm
     thr_sq = thr * thr
     ratio_sq = cfg.edge_length_ratio**2
@@ -245,7 +225,7 @@ def ransac_torch(
         if close_idx.numel() == 0:
             continue
         rot, trans = rot[close_idx], trans[close_idx]
-        coeffs = _hypothesis_coefficients(rot, trans)
+        coeffs = hypothesis_coefficients(rot, trans)
         costs = _truncated_costs(coeffs, features, thr_sq, chunk, buffer)
         if pool_size:
             # Only the cheapest new hypotheses can enter the pool: suppression walks the rest

@@ -6,11 +6,12 @@ import numpy as np
 import torch
 
 from .config import Registration, RegistrationConfig, failed_registration
-from .kabsch import kabsch
+from .kabsch import rotation_from_covariance
 from .ransac_open3d import ransac_open3d
 from .ransac_torch import ransac_torch
+from .residuals import hypothesis_coefficients, residual_features, weighted_moments
 
-__all__ = ["refit_on_inliers", "register", "register_hypotheses"]
+__all__ = ["refit_batch", "refit_on_inliers", "register", "register_hypotheses"]
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -63,13 +64,7 @@ def refit_on_inliers(
     inlier_distance_mm: float,
     iterations: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares refits of a pose on its inliers, in float64.
-
-    Each round fits Kabsch to the current inliers and recomputes them, until the inlier set no
-    longer changes. A refit is kept even when a marginal inlier or two drop out: the 3-point
-    hypothesis can be degrees off while all its inliers still lie within the distance, and the
-    fit on all of them is the better pose. Only a collapse (fewer than half the inliers, or < 3)
-    keeps the previous pose.
+    """Least-squares refits of one pose on its inliers, in float64 (``refit_batch`` of one).
 
     Args:
         src: (K, 3) float64 source points of the correspondences, mm.
@@ -79,40 +74,87 @@ def refit_on_inliers(
         iterations: refit rounds at most (0: only the inliers of the starting pose).
 
     Returns:
-        R (3, 3), t (3,), inlier mask (K,) bool of the returned pose (among the
-        correspondences within 3 inlier distances of the starting pose).
+        R (3, 3), t (3,), inlier mask (K,) bool of the returned pose.
     """
-    residual = _residuals(src, dst, rot, trans)
-    # The rounds run on the correspondences within 3 inlier distances of the start: a refit moves
-    # the pose by far less, and with top-k matching K is ~10^4 while this band holds ~10^2-10^3.
-    band = np.flatnonzero(residual < 3.0 * inlier_distance_mm)
-    src_b, dst_b = src[band], dst[band]
-    inlier = residual[band] < inlier_distance_mm
+    rots, transs, inliers = refit_batch(src, dst, np.asarray(rot)[None], np.asarray(trans)[None], inlier_distance_mm, iterations)
+    return rots[0], transs[0], inliers[0]
+
+
+def refit_batch(
+    src: np.ndarray,
+    dst: np.ndarray,
+    rots: np.ndarray,
+    transs: np.ndarray,
+    inlier_distance_mm: float,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares refits of B poses on their inliers at once, in float64.
+
+    Each round fits Kabsch to every pose's current inliers (one batched, inlier-weighted solve)
+    and recomputes them; a pose stops when its inlier set no longer changes. A refit is kept even
+    when a marginal inlier or two drop out: the 3-point hypothesis can be degrees off while all
+    its inliers still lie within the distance, and the fit on all of them is the better pose.
+    Only a collapse (fewer than half the inliers, or < 3) keeps the previous pose. Batching
+    matters: refitting RANSAC's 32 candidates one by one cost ~100 small calls per object.
+
+    Args:
+        src: (K, 3) float64 source points of the correspondences, mm.
+        dst: (K, 3) float64 destination points.
+        rots: (B, 3, 3) starting rotations; transs: (B, 3) starting translations, mm.
+        inlier_distance_mm: residual below which a correspondence is an inlier.
+        iterations: refit rounds at most (0: only the inliers of the starting poses).
+
+    Returns:
+        R (B, 3, 3), t (B, 3), inlier masks (B, K) bool of the returned poses (inliers are
+        taken among the correspondences within 3 inlier distances of each starting pose: a
+        refit moves the pose by far less).
+    """
+    if rots.ndim != 3 or rots.shape[1:] != (3, 3) or transs.shape != (rots.shape[0], 3):
+        raise ValueError(f"rots must be (B, 3, 3) and transs (B, 3), got {tuple(rots.shape)} and {tuple(transs.shape)}")
+    # Centred points keep the expanded squared residuals (fcgf6d.registration.residuals) exact to
+    # ~1e-12 mm^2 in float64; each round is then two small GEMMs and B 3 x 3 SVDs.
+    mu_src, mu_dst = src.mean(0), dst.mean(0)
+    features = residual_features(torch.from_numpy(src - mu_src), torch.from_numpy(dst - mu_dst))
+    rot = torch.from_numpy(np.array(rots, np.float64))
+    trans = torch.from_numpy(np.asarray(transs, np.float64) + np.asarray(rots, np.float64) @ mu_src - mu_dst)
+    thr_sq = inlier_distance_mm**2
+    residual_sq = hypothesis_coefficients(rot, trans) @ features
+    band = residual_sq < 9.0 * thr_sq
+    inlier = residual_sq < thr_sq
+    active = torch.ones(len(rot), dtype=torch.bool)
     for _ in range(iterations):
-        if inlier.sum() < 3:
+        count = inlier.sum(1)
+        active &= count >= 3
+        if not bool(active.any()):
             break
-        r_new, t_new = kabsch(torch.from_numpy(src_b[inlier])[None], torch.from_numpy(dst_b[inlier])[None])
-        r_new, t_new = r_new[0].numpy(), t_new[0].numpy()
-        if not (np.isfinite(r_new).all() and np.isfinite(t_new).all()):
-            break
-        inlier_new = _residuals(src_b, dst_b, r_new, t_new) < inlier_distance_mm
-        if inlier_new.sum() < max(3, inlier.sum() / 2):
-            break
-        converged = bool((inlier_new == inlier).all())
-        rot, trans, inlier = r_new, t_new, inlier_new
-        if converged:
-            break
-    full = np.zeros(len(src), bool)
-    full[band[inlier]] = True
-    return rot, trans, full
+        n, sum_src, sum_dst, sum_src_dst = weighted_moments(inlier.to(torch.float64), features)
+        n = n.clamp_min(1.0)[:, None]
+        mean_src, mean_dst = sum_src / n, sum_dst / n
+        r_new = rotation_from_covariance(sum_src_dst - n[:, :, None] * mean_src[:, :, None] * mean_dst[:, None, :])
+        t_new = mean_dst - (r_new @ mean_src[:, :, None]).squeeze(-1)
+        finite = torch.isfinite(r_new).flatten(1).all(1) & torch.isfinite(t_new).all(1)
+        inlier_new = band & (hypothesis_coefficients(r_new, t_new) @ features < thr_sq)
+        count_new = inlier_new.sum(1)
+        accept = active & finite & (count_new >= 3) & (count_new >= count / 2)
+        converged = (inlier_new == inlier).all(1)
+        rot = torch.where(accept[:, None, None], r_new, rot)
+        trans = torch.where(accept[:, None], t_new, trans)
+        inlier = torch.where(accept[:, None], inlier_new, inlier)
+        active = accept & ~converged
+    # Undo the centring: dst = R (src - mu_src) + t_c + mu_dst.
+    rot_np = rot.numpy()
+    return rot_np, trans.numpy() + mu_dst - rot_np @ mu_src, inlier.numpy()
 
 
 def _spread_mm(points: np.ndarray) -> float:
     """Second singular value of the centred points / sqrt(n): ~0 when they lie on a line or a point."""
     if len(points) < 3:
         return 0.0
-    sv = np.linalg.svd(points - points.mean(0), compute_uv=False)
-    return float(sv[1] / np.sqrt(len(points)))
+    centred = points - points.mean(0)
+    # Squared singular values are the eigenvalues of the 3 x 3 scatter matrix (ascending): one
+    # tiny eigenproblem instead of an SVD of all the inliers, per candidate pose.
+    squared = np.linalg.eigvalsh(centred.T @ centred)
+    return float(np.sqrt(max(squared[1], 0.0) / len(points)))
 
 
 def register(
@@ -182,12 +224,19 @@ def register_hypotheses(
     if count == 0:
         return [failed_registration(cfg.backend, iterations)]
 
+    rots, transs, inliers = refit_batch(
+        src64, dst64, np.stack([r for r, _ in starts]), np.stack([t for _, t in starts]),
+        cfg.inlier_distance_mm, cfg.refit_iterations,
+    )
+    # Two poses are one when they move every corresponded object point to within the inlier
+    # distance of each other; top-k matching repeats each object point k times, once suffices.
+    distinct_src = src64[np.unique(pairs_np[:, 0], return_index=True)[1]]
     results: list[Registration] = []
-    for rot, trans in starts:
+    for rot, trans, inlier in zip(rots, transs, inliers):
         if len(results) == cfg.hypotheses:
             break
-        reg = _refit(src64, dst64, rot, trans, cfg, iterations)
-        if reg.ok and not any(_same_pose(src64, reg, kept, cfg.inlier_distance_mm) for kept in results):
+        reg = _registration(src64, dst64, rot, trans, inlier, cfg, iterations)
+        if reg.ok and not any(_same_pose(distinct_src, reg, kept, cfg.inlier_distance_mm) for kept in results):
             results.append(reg)
     return results or [failed_registration(cfg.backend, iterations)]
 
@@ -197,12 +246,12 @@ def _same_pose(points: np.ndarray, a: Registration, b: Registration, tol_mm: flo
     return bool(np.max(np.linalg.norm(points @ (a.R - b.R).T + (a.t - b.t), axis=1)) < tol_mm)
 
 
-def _refit(
-    src64: np.ndarray, dst64: np.ndarray, rot: np.ndarray, trans: np.ndarray, cfg: RegistrationConfig, iterations: int
+def _registration(
+    src64: np.ndarray, dst64: np.ndarray, rot: np.ndarray, trans: np.ndarray, inlier: np.ndarray,
+    cfg: RegistrationConfig, iterations: int,
 ) -> Registration:
-    """Least-squares refit of one hypothesis and its statistics (ok=False when it degenerates)."""
+    """The statistics of one refit pose and its inlier mask (ok=False when it degenerates)."""
     k = src64.shape[0]
-    rot, trans, inlier = refit_on_inliers(src64, dst64, rot, trans, cfg.inlier_distance_mm, cfg.refit_iterations)
     n_in = int(inlier.sum())
     if n_in < cfg.min_inliers or _spread_mm(src64[inlier]) < _MIN_SPREAD_MM:
         return failed_registration(cfg.backend, iterations)

@@ -1,0 +1,41 @@
+"""`EstimatorConfig`: the estimator's run-time knobs (preprocessing comes from the checkpoint)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["EstimatorConfig"]
+
+
+class EstimatorConfig(BaseModel):
+    """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    registration_backend: str = Field("torch", pattern="^(torch|open3d)$")
+    ransac_iterations: int = Field(10_000, ge=10)
+    inlier_voxels: float = Field(2.0, gt=0, description="RANSAC inlier distance in voxels")
+    matching_budget_mb: float = Field(64.0, gt=0)
+    # 1 = mutual nearest neighbours (the paper); k > 1 keeps each object point's k nearest scene
+    # points (for weaker features: k = 8 doubled ADD(S)-0.1d of the CPU demo model on its
+    # calibration renders, so its checkpoint records it, see PoseEstimator).
+    matching_top_k: int = Field(1, ge=1)
+    # > 1: RANSAC keeps this many distinct poses and the one of highest confidence (visible-surface
+    # agreement with the depth, inliers, residuals) wins; 1 = the pose with most inliers (paper).
+    hypotheses: int = Field(1, ge=1, le=64)
+    # With refine: ICP on this many of the most confident candidates, then the best refined one
+    # wins. All of them by default: on the held-out split ICP on all 8 gave 0.39 ADD(S)-0.1d
+    # against 0.37 unrefined at 3x the time, while ICP on the top 1-4 gained nothing.
+    refine_hypotheses: int = Field(64, ge=1, le=64)
+    # "compatible": RANSAC draws distance-compatible triples (fcgf6d.registration.sampling);
+    # with top-8 matching in crops it lifted ADD(S)-0.1d on the calibration split from 0.37 to
+    # 0.46-0.50 (lmo@2 networks, GT boxes, three RANSAC seeds).
+    sampling: Literal["uniform", "compatible"] = "uniform"
+    # Objects solved at once in threads (matching, RANSAC and verification of one object per
+    # thread; the RANSAC's CPU ops are single-threaded by design, see ransac_torch).
+    solve_threads: int = Field(1, ge=1, le=64)
+    icp_iterations: int = Field(30, ge=1)
+    icp_distance_voxels: float = Field(2.0, gt=0)
+    seed: int = 0
