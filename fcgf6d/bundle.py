@@ -28,6 +28,7 @@ __all__ = [
     "bundle_files",
     "load_bundle",
     "load_bundle_from_store",
+    "manifest_preprocess",
 ]
 
 FORMAT_VERSION = 1
@@ -145,6 +146,21 @@ def bundle_files(
     }
 
 
+def manifest_preprocess(manifest: dict[str, Any]) -> PreprocessConfig:
+    """The preprocessing a version's metrics were measured with (its manifest's `preprocess`).
+
+    Raises:
+        pydantic.ValidationError: a field is invalid.
+    """
+    pre_fields = dict(manifest["preprocess"])
+    # Manifests older than `crop_resolution` were measured (and their confidence calibrated) on
+    # crops of the frame's sample: keep serving them the way their recorded metrics say.
+    pre_fields.setdefault("crop_resolution", "sampled")
+    # ... and, older than `measured_depth`, on depth whose measured pixels the hole filling moved.
+    pre_fields.setdefault("measured_depth", "smoothed")
+    return PreprocessConfig.model_validate(pre_fields)
+
+
 def load_bundle(
     manifest: dict[str, Any],
     scene_state: dict[str, torch.Tensor],
@@ -165,13 +181,7 @@ def load_bundle(
     if fmt != FORMAT_VERSION:
         raise ValueError(f"checkpoint format {fmt} is not supported by this code (supports {FORMAT_VERSION})")
     network = UNetConfig.model_validate(manifest["network"])
-    pre_fields = dict(manifest["preprocess"])
-    # Manifests older than `crop_resolution` were measured (and their confidence calibrated) on
-    # crops of the frame's sample: keep serving them the way their recorded metrics say.
-    pre_fields.setdefault("crop_resolution", "sampled")
-    # ... and, older than `measured_depth`, on depth whose measured pixels the hole filling moved.
-    pre_fields.setdefault("measured_depth", "smoothed")
-    preprocess = PreprocessConfig.model_validate(pre_fields)
+    preprocess = manifest_preprocess(manifest)
     scene_net = build_unet(network)
     missing, unexpected = scene_net.load_state_dict(scene_state, strict=False)
     if missing or unexpected:

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Literal
+import json
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["EstimatorConfig"]
+__all__ = ["EstimatorConfig", "parse_estimator_settings"]
 
 
 class EstimatorConfig(BaseModel):
@@ -39,3 +40,17 @@ class EstimatorConfig(BaseModel):
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
     seed: int = 0
+
+
+def parse_estimator_settings(text: str) -> dict[str, Any]:
+    """Estimator settings given as a JSON object (a CLI flag), validated; returns only the keys
+    given, so that they can be laid over a checkpoint's tuned settings.
+
+    Raises:
+        ValueError: not JSON, not an object, or a setting unknown or out of range (the message
+            names it; json.JSONDecodeError and pydantic.ValidationError are ValueErrors).
+    """
+    settings = json.loads(text)
+    if not isinstance(settings, dict):
+        raise ValueError(f"not a JSON object: {text!r}")
+    return EstimatorConfig.model_validate(settings).model_dump(exclude_unset=True)

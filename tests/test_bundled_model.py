@@ -146,3 +146,40 @@ def test_evaluate_cli_applies_estimator_overrides_and_refuses_bad_ones(tmp_path,
             main(["--model", REF, "--split", str(tmp_path / "split"), "--estimator", bad])
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_republishing_a_version_keeps_its_networks_and_preprocessing(tmp_path, capsys) -> None:
+    """`training.publish --from-version` makes a new version from a published one's networks:
+    byte-identical weights, the same preprocessing and training record (plus where it came
+    from), the new estimator settings, and the same object cache (recomputed with its seed).
+    Bad sources and flag mixes exit with a usage error and publish nothing."""
+    from safetensors.torch import load as load_safetensors
+
+    from training.publish import main, publish_version
+
+    source = ModelStore(default_root())
+    target = ModelStore(tmp_path / "store")
+    version = publish_version(source, REF, LMO_MODELS, target, "lmo", estimator={"ransac_iterations": 3000})
+    old, new = source.verify(REF), target.verify(f"lmo@{version}")
+    for name in ("scene_net.safetensors", "object_net.safetensors"):
+        assert new["files"][name]["sha256"] == old["files"][name]["sha256"]
+    assert new["preprocess"] == old["preprocess"] and new["config"] == old["config"] and new["seed"] == old["seed"]
+    assert new["training"] == {**old["training"], "republished_from": f"lmo@{old['version']}"}
+    assert new["estimator"] == {"ransac_iterations": 3000}
+    old_cache = load_safetensors(source.read_bytes(REF, "objects.safetensors"))
+    new_cache = load_safetensors(target.read_bytes(f"lmo@{version}", "objects.safetensors"))
+    assert old_cache.keys() == new_cache.keys()
+    for key, tensor in old_cache.items():
+        assert np.allclose(tensor.numpy(), new_cache[key].numpy(), atol=1e-5), key
+
+    for argv, message in [
+        (["--from-version", "lmo@nosuch"], "nosuch"),
+        (["--from-version", "lmo@1", "--run", "runs/x"], "not allowed with"),
+        (["--from-version", "lmo@1", "--train-command", "x"], "--train-command"),
+        (["--from-version", "lmo@1", "--estimator", '{"hypotheses": 0}'], "hypotheses"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, "--models", str(LMO_MODELS), "--store", str(tmp_path / "store")])
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
+    assert target.list_versions("lmo") == [version]

@@ -21,6 +21,7 @@ import torch
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry, load_bundle_from_store
 from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator
+from fcgf6d.estimator_config import parse_estimator_settings
 from fcgf6d.matching import mutual_nearest
 from fcgf6d.metrics import add_or_adds, adds, adds_auc, format_table, rre_deg, rte_mm
 from model_store import ModelStore, default_root
@@ -221,9 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = parser.parse_args(argv)
     try:
-        overrides = json.loads(args.estimator)
-        if not isinstance(overrides, dict):
-            raise ValueError("not a JSON object")
+        overrides = parse_estimator_settings(args.estimator)
         if args.backend:
             overrides["registration_backend"] = args.backend
         cfg = EstimatorConfig.model_validate(overrides) if overrides else None

@@ -2,6 +2,11 @@
 
     python -m training.publish --run runs/demo --models ../shared/data/lmo/models --name lmo \\
         [--calib-split data/synth_lmo_calib] [--eval-split data/synth_lmo_test] [--promote production]
+    python -m training.publish --from-version lmo@6 --models ... --estimator '{...}' ...
+
+`--from-version` republishes a published version's networks (the same weights and preprocessing)
+as a new version, e.g. with other run-time estimator settings and a confidence recalibrated for
+them.
 
 The object network runs here, once per object, so that the service needs only the scene network
 at run time. With --calib-split the confidence is calibrated (a logistic model on registration
@@ -23,8 +28,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from fcgf6d.bundle import FORMAT_VERSION, ModelBundle, ObjectEntry, PreprocessConfig, bundle_files, load_bundle
+from fcgf6d.bundle import (
+    FORMAT_VERSION, ModelBundle, ObjectEntry, PreprocessConfig, bundle_files, load_bundle, manifest_preprocess,
+)
 from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator
+from fcgf6d.estimator_config import parse_estimator_settings
 from fcgf6d.features import compute_features
 from fcgf6d.geometry import sample_indices, voxelize
 from fcgf6d.nets import UNetConfig
@@ -32,7 +40,7 @@ from fcgf6d.objects import ObjectModel, sample_surface
 from fcgf6d.registration import ConfidenceModel, roc_auc
 from model_store import ModelStore
 
-__all__ = ["absent_object_evidence", "build_object_cache", "calibrate_confidence", "code_revision", "publish_networks"]
+__all__ = ["absent_object_evidence", "build_object_cache", "calibrate_confidence", "code_revision", "publish_networks", "publish_run", "publish_version"]
 
 POOL_POINTS = 20_000
 
@@ -254,9 +262,52 @@ def publish_run(
     )
 
 
+def publish_version(
+    source: ModelStore,
+    ref: str,
+    models_dir: str | Path,
+    store: ModelStore,
+    name: str,
+    **kwargs: Any,
+) -> int:
+    """Republish the networks of version `ref` of `source` (verified first) as a new version of
+    `name` in `store`: the same weights, training config and preprocessing (legacy manifests
+    read as `load_bundle` serves them), with the manifest's `training` record carried over plus
+    `republished_from`. The object cache is recomputed with the same seed.
+
+    Raises:
+        model_store.StoreError: `ref` does not resolve or fails verification.
+        ValueError: the weights do not fit the manifest's network.
+    """
+    from fcgf6d.nets import FeaturePair
+    from fcgf6d.objects import LMO_NAMES, load_catalogue
+    from training.config import TrainConfig
+
+    resolved = source.resolve(ref)
+    manifest = source.verify(resolved)
+    cfg = TrainConfig.model_validate(manifest["config"])
+    model = FeaturePair(cfg.model.net, cfg.model.shared_weights)
+    names = ["object_net"] if model.shared else ["object_net", "scene_net"]
+    for net_name in names:
+        state = source.load_tensors(resolved, f"{net_name}.safetensors", "cpu", verify=False)
+        try:
+            getattr(model, net_name).load_state_dict(state)
+        except RuntimeError as exc:
+            raise ValueError(f"{ref}: {net_name}.safetensors does not fit the manifest's network: {exc}") from exc
+    model.eval()
+    catalogue = load_catalogue(models_dir, names=LMO_NAMES, object_ids=cfg.data.object_ids)
+    training = {**(manifest.get("training") or {}), "republished_from": f"{manifest['name']}@{manifest['version']}"}
+    return publish_networks(
+        store, name, model.scene_net, model.object_net, cfg.model.net, manifest_preprocess(manifest), catalogue,
+        train_config=manifest["config"], seed=int(manifest.get("seed", cfg.seed)), extra={"training": training}, **kwargs,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.publish", description=__doc__.split("\n")[0])
-    parser.add_argument("--run", required=True, help="training run folder")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run", help="training run folder")
+    source.add_argument("--from-version", metavar="NAME@REF", help="republish this version's networks (same weights) from --store")
     parser.add_argument("--models", required=True, help="BOP models folder of the catalogue")
     parser.add_argument("--name", default="lmo", help="model name in the store")
     parser.add_argument("--store", default=None, help="model store root (default: the bundled store)")
@@ -274,11 +325,27 @@ def main(argv: list[str] | None = None) -> int:
     from model_store import default_root
 
     store = ModelStore(args.store or default_root())
-    version = publish_run(
-        args.run, args.models, store, args.name, train_command=args.train_command, calib_split=args.calib_split, eval_split=args.eval_split,
-        prior=args.prior, max_frames=args.max_frames, promote=args.promote, estimator=json.loads(args.estimator),
+    try:
+        estimator = parse_estimator_settings(args.estimator)
+    except ValueError as exc:  # say which setting, before any work
+        parser.error(f"--estimator: {exc}")
+    common: dict[str, Any] = dict(
+        calib_split=args.calib_split, eval_split=args.eval_split, prior=args.prior, max_frames=args.max_frames,
+        promote=args.promote, estimator=estimator,
         command="python -m training.publish " + shlex.join(sys.argv[1:] if argv is None else argv),
     )
+    if args.run:
+        version = publish_run(args.run, args.models, store, args.name, train_command=args.train_command, **common)
+    else:
+        if args.train_command:
+            parser.error("--train-command goes with --run; --from-version carries the source's record over")
+        from model_store.errors import ModelStoreError
+
+        try:
+            store.verify(args.from_version)
+        except ModelStoreError as exc:
+            parser.error(f"--from-version: {exc}")
+        version = publish_version(store, args.from_version, args.models, store, args.name, **common)
     manifest = store.read_manifest(f"{args.name}@{version}")
     print(f"published {args.name}@{version} to {store.root}" + (f", promoted to {args.promote}" if args.promote else ""))
     if manifest.get("metrics"):
