@@ -69,8 +69,9 @@ def test_bundled_model_finds_poses_on_fresh_renders(bundle) -> None:
                 if mode == "full":
                     confidences.append((poses[0].confidence, err < 0.1 * entry.diameter_mm))
     rate = {mode: float(np.mean(s)) for mode, s in successes.items()}
-    # Measured 0.84 (full) and 0.71 (sampled) on these 31 instances with lmo@7, 0.90 and 0.65 with
-    # lmo@6 (10,000 RANSAC hypotheses), 0.81 and 0.61 with lmo@5; random features give ~0.
+    # Measured 0.94 (full) and 0.68 (sampled) on these 31 instances with lmo@8, 0.84 and 0.71 with
+    # lmo@7, 0.90 and 0.65 with lmo@6 (10,000 RANSAC hypotheses), 0.81 and 0.61 with lmo@5;
+    # random features give ~0.
     assert len(successes["full"]) >= 25 and rate["full"] >= MIN_SUCCESS, rate
     assert rate["full"] > rate["sampled"], rate
     good = [c for c, ok in confidences if ok]
