@@ -306,14 +306,16 @@ class PoseEstimator:
                 pairs = mutual_nearest(entry.features, sub_feats, budget_mb=self.cfg.matching_budget_mb, top_k=self.cfg.matching_top_k)
                 pairs = pairs.cpu().numpy()
                 candidates = register_hypotheses(obj_points, region_mm[scene_idx].astype(np.float64), pairs, reg_cfg)
-                if not candidates[0].ok:
-                    timings["registration"] += (time.perf_counter() - start) * 1e3
-                    break
                 # Verification (timed with the registration it completes): of the candidate poses,
                 # the one the depth image supports best; with refine, ICP polishes the most
                 # confident few and the best of those wins.
-                scored = [self._score(scene, reg, reg.R, reg.t, obj_points, obj_normals, spacing, len(pairs)) for reg in candidates]
+                scored = (
+                    [self._score(scene, reg, reg.R, reg.t, obj_points, obj_normals, spacing, len(pairs)) for reg in candidates]
+                    if candidates[0].ok else []
+                )
                 timings["registration"] += (time.perf_counter() - start) * 1e3
+                if not scored:
+                    break
                 if refine:
                     order = sorted(range(len(scored)), key=lambda i: -scored[i][0])[: self.cfg.refine_hypotheses]
                     start = time.perf_counter()

@@ -276,24 +276,19 @@ def publish_version(
     `republished_from`. The object cache is recomputed with the same seed.
 
     Raises:
-        model_store.StoreError: `ref` does not resolve or fails verification.
+        model_store.ModelStoreError: `ref` does not resolve or fails verification.
         ValueError: the weights do not fit the manifest's network.
     """
     from fcgf6d.nets import FeaturePair
     from fcgf6d.objects import LMO_NAMES, load_catalogue
+    from training.checkpoint import load_networks
     from training.config import TrainConfig
 
     resolved = source.resolve(ref)
-    manifest = source.verify(resolved)
+    manifest = source.verify(resolved)  # versions are immutable: the files checked are the files read
     cfg = TrainConfig.model_validate(manifest["config"])
     model = FeaturePair(cfg.model.net, cfg.model.shared_weights)
-    names = ["object_net"] if model.shared else ["object_net", "scene_net"]
-    for net_name in names:
-        state = source.load_tensors(resolved, f"{net_name}.safetensors", "cpu", verify=False)
-        try:
-            getattr(model, net_name).load_state_dict(state)
-        except RuntimeError as exc:
-            raise ValueError(f"{ref}: {net_name}.safetensors does not fit the manifest's network: {exc}") from exc
+    load_networks(model, resolved.path, "cpu")
     model.eval()
     catalogue = load_catalogue(models_dir, names=LMO_NAMES, object_ids=cfg.data.object_ids)
     training = {**(manifest.get("training") or {}), "republished_from": f"{manifest['name']}@{manifest['version']}"}
@@ -341,8 +336,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("--train-command goes with --run; --from-version carries the source's record over")
         from model_store.errors import ModelStoreError
 
-        try:
-            store.verify(args.from_version)
+        try:  # a usage error before any work; publish_version verifies the files
+            store.resolve(args.from_version)
         except ModelStoreError as exc:
             parser.error(f"--from-version: {exc}")
         version = publish_version(store, args.from_version, args.models, store, args.name, **common)
