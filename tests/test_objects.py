@@ -1,4 +1,4 @@
-"""Object catalogue: PLY parsing, BOP metadata, surface sampling, symmetries."""
+"""Object catalogue and its PLY reader (fcgf6d.ply): parsing, BOP metadata, surface sampling, symmetries."""
 
 from __future__ import annotations
 
@@ -10,9 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fcgf6d.objects import (
-    LMO_NAMES, load_catalogue, read_ply, sample_surface, symmetry_transforms, texture_lookup,
-)
+from fcgf6d.objects import LMO_NAMES, load_catalogue, sample_surface, symmetry_transforms, texture_lookup
+from fcgf6d.ply import read_ply
 from paths import HOPE_MODELS, LMO_MODELS
 
 LMO = LMO_MODELS
