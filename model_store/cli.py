@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -213,5 +214,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = " ".join(str(exc).split())  # one line, whatever the exception text holds
         print(f"error: {message}", file=sys.stderr)
         return 1
-    print(json.dumps(record, indent=2, default=str) if as_json else text)
+    try:
+        print(json.dumps(record, indent=2, default=str) if as_json else text, flush=True)
+    except BrokenPipeError:
+        # The reader left early (`... | head`): the command itself succeeded. Point stdout at
+        # /dev/null so that the interpreter's final flush does not raise a second time.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0

@@ -538,6 +538,19 @@ def test_default_root(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     assert _cli("where", env=_env(POSE_MODEL_STORE=str(tmp_path))).stdout.strip() == str(tmp_path)
 
 
+def test_cli_output_into_a_closed_pipe_is_not_an_error() -> None:
+    """`python -m model_store list lmo --json | head -1`: the reader may be gone before the
+    listing is written; the command still exits 0, without a traceback."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # every write into the pipe now fails with EPIPE
+    try:
+        proc = subprocess.run([sys.executable, "-m", "model_store", "list", "lmo", "--json"], cwd=REPO, env=_env(),
+                              stdout=write_end, stderr=subprocess.PIPE, timeout=60)
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 0 and b"Traceback" not in proc.stderr, proc.stderr
+
+
 def test_cli_end_to_end(tmp_path: Path) -> None:
     root = tmp_path / "store"
     src = tmp_path / "src"
