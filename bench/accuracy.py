@@ -11,7 +11,6 @@ object and on average, and latency per object.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,10 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator, points_in_boxes  # noqa: E402
 from fcgf6d.geometry import backproject  # noqa: E402
+from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
 from training.baseline_fpfh import fpfh_pose  # noqa: E402
 from training.bop import BopSplit  # noqa: E402
+from records import record, write_records  # noqa: E402
 from training.evaluate import EvalReport, evaluate_bundle, gt_box, load_bundle_from_store, score_instance, summarise  # noqa: E402
 
 
@@ -74,10 +75,13 @@ def main() -> int:
                         help='estimator settings over the checkpoint\'s tuned ones, JSON, e.g. \'{"hypotheses": 1}\'')
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    try:
+        overrides = parse_estimator_settings(args.estimator) if args.estimator else {}
+    except ValueError as exc:
+        parser.error(f"--estimator: {exc}")
     torch.set_num_threads(args.threads)
     store = ModelStore(args.store or default_root())
     bundle = load_bundle_from_store(store, args.model, "cpu")
-    overrides = json.loads(args.estimator) if args.estimator else {}
     cfg = EstimatorConfig(**overrides) if overrides else None
     params = {"model": f"{bundle.name}@{bundle.version}", "split": Path(args.split).name, "prior": args.prior,
               "threads": args.threads, "estimator": PoseEstimator(bundle, cfg).cfg.model_dump()}
@@ -92,10 +96,9 @@ def main() -> int:
             for metric in ("ADD(S)-0.1d", "ADD-S AUC", "ms/object"):
                 value = row.get(metric)
                 if value is not None and np.isfinite(value):
-                    records.append({"bench": "accuracy", "params": {**params, "method": method, "object": row["object"]},
-                                    "metric": metric, "value": float(value)})
+                    records.append(record("accuracy", {**params, "method": method, "object": row["object"]}, metric, value))
     if args.json:
-        Path(args.json).write_text(json.dumps(records, indent=1))
+        write_records(args.json, records)
     return 0
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import sys
 import tempfile
@@ -37,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, ModelStoreError, default_root  # noqa: E402
+from records import record, write_records  # noqa: E402
 from service.imaging import decode_depth, decode_rgb  # noqa: E402
 from service.loader import load_model  # noqa: E402
 
@@ -179,15 +179,14 @@ def main(argv: list[str] | None = None) -> int:
                     for stage in STAGES:
                         values = sorted(r[stage] for r in runs)
                         row[f"{stage}_ms"] = statistics.median(values)
-                        records.append({"bench": "latency", "params": params, "metric": f"{stage}_ms_p50", "value": row[f"{stage}_ms"]})
-                        records.append({"bench": "latency", "params": params, "metric": f"{stage}_ms_max", "value": values[-1]})
+                        records.append(record("latency", params, f"{stage}_ms_p50", row[f"{stage}_ms"]))
+                        records.append(record("latency", params, f"{stage}_ms_max", values[-1]))
                     rows.append(row)
                     print(f"{device} {len(objects)} objects V_S={n_points}: total {row['total_ms']:.1f} ms", file=sys.stderr)
     print(f"model {ref}, {args.frames} frames {args.size}, {args.repeats} runs each, medians in ms")
     print(format_table(rows, floatfmt=".1f"))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=1))
+        write_records(args.json, records)
     return 0
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import socket
 import statistics
 import subprocess
@@ -29,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.metrics import format_table  # noqa: E402
+from records import record, write_records  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 LOOPBACK = {"127.0.0.1", "localhost", "::1"}
@@ -180,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
             params = {"model": f"{model['name']}@{model['version']}", "device": model["device"], "clients": clients,
                       "seconds": args.seconds, "objects": args.objects or len(objects), "size": args.size}
             for metric in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "peak_rss_mb"):
-                records.append({"bench": "load", "params": params, "metric": metric, "value": row[metric]})
+                if math.isfinite(row[metric]):  # no peak RSS for a --url server without --pid
+                    records.append(record("load", params, metric, row[metric]))
             print(f"{clients} clients: {row['rps']:.2f} req/s, statuses {statuses}", file=sys.stderr)
     finally:
         if proc is not None:
@@ -189,8 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"model {model['name']}@{model['version']} on {model['device']}, {args.seconds:.0f} s per level")
     print(format_table(rows, floatfmt=".1f"))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=1))
+        write_records(args.json, records)
     return 0
 
 

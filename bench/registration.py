@@ -17,7 +17,6 @@ over problems of the time of ``register`` (the fastest of ``--repeats`` runs, si
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -61,6 +60,7 @@ from fcgf6d.metrics import add_or_adds, format_table  # noqa: E402
 from fcgf6d.objects import ObjectModel, load_catalogue, sample_surface  # noqa: E402
 from fcgf6d.registration import RegistrationConfig, register  # noqa: E402
 from fcgf6d.registration.icp import facing_camera  # noqa: E402
+from records import record, write_records  # noqa: E402
 
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models"
@@ -160,7 +160,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                 params = {"backend": backend, "device": device, "iterations": iterations, "inlier_ratio": ratio,
                           "threads": args.threads, "sampling": sampling}
                 for metric, key in (("success_rate", "success"), ("time_ms_median", "median ms")):
-                    records.append({"bench": "registration", "params": params, "metric": metric, "value": result[key]})
+                    records.append(record("registration", params, metric, result[key]))
                 rows.append({"inlier ratio": ratio, "iterations": iterations, "backend": backend, "device": device,
                              "sampling": sampling, **result})
                 print(f"ratio {ratio:.2f} iters {iterations:>6} {backend:>6}/{device:<4} {sampling:>10} "
@@ -178,7 +178,7 @@ def main() -> int:
     records = run(args)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(records, indent=1))
+        write_records(args.json, records)
     return 0
 
 

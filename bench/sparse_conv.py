@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.features import make_sparse_batch  # noqa: E402
 from fcgf6d.nets import ARCH_PRESETS, UNetConfig, build_unet  # noqa: E402
+from records import record, write_records  # noqa: E402
 
 VOXEL_MM = 2.0
 
@@ -172,12 +173,9 @@ def main() -> None:
                               "threads": args.threads if device == "cpu" else None, "pass": pass_}
                     mem_metric = "peak_rss_mb" if device == "cpu" else "peak_cuda_mb"
                     records += [
-                        {"bench": "sparse_conv", "params": params, "metric": "latency_ms_median",
-                         "value": round(res["median_ms"], 1)},
-                        {"bench": "sparse_conv", "params": params, "metric": "cpu_ms_median",
-                         "value": round(res["cpu_ms"], 1)},
-                        {"bench": "sparse_conv", "params": params, "metric": mem_metric,
-                         "value": round(res["peak_mb"], 1)},
+                        record("sparse_conv", params, "latency_ms_median", round(res["median_ms"], 1)),
+                        record("sparse_conv", params, "cpu_ms_median", round(res["cpu_ms"], 1)),
+                        record("sparse_conv", params, mem_metric, round(res["peak_mb"], 1)),
                     ]
                     rows.append((net_name, res["voxels_actual"], device, pass_,
                                  res["median_ms"], res["min_ms"], res["cpu_ms"], res["peak_mb"]))
@@ -194,8 +192,7 @@ def main() -> None:
               f"{r[6]:9.1f} {r[7]:8.1f}")
     print("cpu ms: process CPU time of all threads (less sensitive to other load than wall time)")
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=1))
+        write_records(args.json, records)
 
 
 if __name__ == "__main__":

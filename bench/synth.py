@@ -6,7 +6,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import sys
@@ -17,6 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.objects import load_catalogue  # noqa: E402
+from records import record, write_records  # noqa: E402
 from training.synth.config import CameraConfig, SynthConfig  # noqa: E402
 from training.synth.writer import render_scene, render_split  # noqa: E402
 
@@ -51,8 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     n = sum(1 for s in range(scenes) for _ in render_scene(catalogue, cfg, args.seed, s))
     took, cpu = time.perf_counter() - start, cpu_seconds() - cpu
     params = {"size": args.size, "frames": n, "frames_per_scene": args.frames_per_scene, "workers": 1, "write": False}
-    records.append({"bench": "synth", "params": params, "metric": "frames_per_s", "value": n / took})
-    records.append({"bench": "synth", "params": params, "metric": "cpu_s_per_frame", "value": cpu / n})
+    records.append(record("synth", params, "frames_per_s", n / took))
+    records.append(record("synth", params, "cpu_s_per_frame", cpu / n))
 
     for workers in (int(x) for x in args.workers.split(",")):
         with tempfile.TemporaryDirectory() as tmp:
@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
             took, cpu = time.perf_counter() - start, cpu_seconds() - cpu
         params = {"size": args.size, "frames": frames, "frames_per_scene": args.frames_per_scene,
                   "workers": workers, "write": True}
-        records.append({"bench": "synth", "params": params, "metric": "frames_per_s", "value": frames / took})
-        records.append({"bench": "synth", "params": params, "metric": "cpu_s_per_frame", "value": cpu / frames})
+        records.append(record("synth", params, "frames_per_s", frames / took))
+        records.append(record("synth", params, "cpu_s_per_frame", cpu / frames))
 
     print(f"load average before: {load[0]:.2f}, after: {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs)")
     print("| size | frames | workers | writes BOP | frames/s | CPU s/frame |\n|---|---|---|---|---|---|")
@@ -71,8 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {q['size']} | {q['frames']} | {q['workers']} | {'yes' if q['write'] else 'no'} "
               f"| {fps['value']:.2f} | {cpu_rec['value']:.3f} |")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=2) + "\n")
+        write_records(args.json, records)
     return 0
 
 

@@ -1,0 +1,123 @@
+"""The benchmarks run end to end on tiny settings and write the records the README promises.
+
+Each script runs as a user runs it (``python bench/x.py ... --json PATH``, a subprocess); the test
+checks the record shape with ``bench/records.py`` and that the numbers mean what they say
+(success rates in [0, 1], positive times, one record per case asked for). Timings themselves are
+not asserted: speed goes in the benchmarks, not in tests.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from paths import LMO_MODELS
+
+REPO = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("bench_records", REPO / "bench" / "records.py")
+assert _spec is not None and _spec.loader is not None
+records_module = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(records_module)
+
+
+def _run_bench(script: str, *args: str, out: Path, timeout: float = 300) -> list[dict]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / script), *args, "--json", str(out)], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip(), "a bench prints its table"
+    records = json.loads(out.read_text())
+    records_module.check_records(records)
+    assert records and {r["bench"] for r in records} == {script.removesuffix(".py")}
+    return records
+
+
+def _by_metric(records: list[dict], metric: str) -> list[dict]:
+    return [r for r in records if r["metric"] == metric]
+
+
+def test_check_records_names_the_bad_record() -> None:
+    good = records_module.record("x", {"a": 1}, "time_ms", 3)
+    records_module.check_records([good])
+    for bad, message in (
+        ({**good, "value": float("nan")}, "record 1: value must be a finite number"),
+        ({**good, "value": "3"}, "record 1: value must be a finite number"),
+        ({**good, "metric": ""}, "record 1: bench and metric"),
+        ({**good, "params": [1]}, "record 1: params must be an object"),
+        ({"bench": "x", "metric": "m", "value": 1}, "record 1: want keys"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            records_module.check_records([good, bad])
+    with pytest.raises(ValueError, match="must be a list"):
+        records_module.check_records("not records")  # type: ignore[arg-type]
+
+
+def test_registration_bench_compares_both_backends(tmp_path: Path) -> None:
+    records = _run_bench("registration.py", "--objects", "1", "--trials", "2", "--iterations", "300",
+                         "--pairs", "300", "--inlier-ratios", "0.5", "--devices", "cpu", "--repeats", "1",
+                         "--threads", "1", out=tmp_path / "r.json")
+    success = _by_metric(records, "success_rate")
+    assert {r["params"]["backend"] for r in success} == {"torch", "open3d"}
+    # Half the pairs right and 300 triples: both recover the poses (the torch backend runs both
+    # samplings).
+    assert all(r["value"] == 1.0 for r in success), success
+    assert all(r["value"] > 0 for r in _by_metric(records, "time_ms_median"))
+
+
+def test_sparse_conv_bench_reports_time_and_memory(tmp_path: Path) -> None:
+    records = _run_bench("sparse_conv.py", "--net", "MinkUNet14-small", "--voxels", "2000", "--repeats", "1",
+                         "--passes", "forward", "--devices", "cpu", "--threads", "1", out=tmp_path / "s.json")
+    assert sorted(r["metric"] for r in records) == ["cpu_ms_median", "latency_ms_median", "peak_rss_mb"]
+    assert all(r["value"] > 0 for r in records) and records[0]["params"]["voxels"] == 2000
+
+
+def test_synth_bench_counts_frames(tmp_path: Path) -> None:
+    records = _run_bench("synth.py", "--models", str(LMO_MODELS), "--frames", "2", "--frames-per-scene", "2",
+                         "--size", "160x120", "--workers", "1", out=tmp_path / "y.json")
+    fps = _by_metric(records, "frames_per_s")
+    assert sorted(r["params"]["write"] for r in fps) == [False, True]
+    assert all(r["params"]["frames"] == 2 and r["value"] > 0 for r in fps)
+
+
+def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
+    records = _run_bench("latency.py", "--objects", "1", "--scene-points", "2000", "--frames", "1", "--repeats", "1",
+                         "--size", "320x240", "--devices", "cpu", "--threads", "1", "--prior", "gt",
+                         out=tmp_path / "l.json")
+    p50 = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
+    assert {"decode_ms_p50", "preprocess_ms_p50", "network_ms_p50", "total_ms_p50"} <= set(p50), sorted(p50)
+    assert p50["total_ms_p50"] >= p50["network_ms_p50"] > 0
+
+
+def test_accuracy_bench_runs_both_methods_on_a_rendered_split(tmp_path: Path) -> None:
+    from training.synth.config import SynthConfig
+    from training.synth.writer import render_split
+
+    cfg = SynthConfig.model_validate({"frames_per_scene": 1})
+    render_split(LMO_MODELS, tmp_path / "split", scenes=1, seed=4243, cfg=cfg, workers=1, progress=False)
+    records = _run_bench("accuracy.py", "--split", str(tmp_path / "split"), "--model", "lmo@production",
+                         "--prior", "gt", "--max-frames", "1", "--threads", "1", out=tmp_path / "a.json")
+    add = _by_metric(records, "ADD(S)-0.1d")
+    assert {r["params"]["method"] for r in add} == {"fcgf6d", "fpfh_ransac_icp"}
+    assert all(0.0 <= r["value"] <= 1.0 for r in add)
+    assert all(r["params"]["model"].startswith("lmo@") for r in records)
+
+
+def test_accuracy_bench_refuses_a_bad_estimator_setting(tmp_path: Path) -> None:
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / "accuracy.py"), "--split", str(tmp_path),
+                           "--estimator", '{"hypotheses": 0}'], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--estimator" in proc.stderr and "hypotheses" in proc.stderr, proc.stderr
+
+
+def test_load_bench_against_a_server_it_starts(tmp_path: Path) -> None:
+    records = _run_bench("load.py", "--concurrency", "1", "--seconds", "2", "--objects", "1", "--size", "320x240",
+                         out=tmp_path / "d.json")
+    values = {r["metric"]: r["value"] for r in records}
+    assert values["errors"] == 0 and values["rps"] > 0 and values["p99_ms"] >= values["p50_ms"] > 0
+    assert values["peak_rss_mb"] > 100  # the server's model and torch, sampled by pid
+    assert records[0]["params"]["clients"] == 1 and records[0]["params"]["model"].startswith("lmo@")
