@@ -25,8 +25,8 @@ def test_retry_policy_takes_the_most_confident_answer_only_where_the_base_doubts
     # right; 6: base confident and wrong, kept; 8: doubtful, `other` is more confident but wrong.
     np.testing.assert_array_equal(cmp.retry_policy(), [True, True, False, False])
     rows = {row["run"]: row for row in cmp.rows()}
-    assert rows["base"]["ADD(S)-0.1d"] == 0.5 and rows["retry < 0.5"]["ADD(S)-0.1d"] == 0.5
-    assert rows["oracle (any run)"]["ADD(S)-0.1d"] == 1.0 and rows["base"]["doubtful"] == 2
+    assert rows["base"]["success"] == 0.5 and rows["retry < 0.5"]["success"] == 0.5
+    assert rows["oracle (any run)"]["success"] == 1.0 and rows["base"]["doubtful"] == 2
     with pytest.raises(ValueError, match="different instances"):
         compare_variants({"base": base, "other": other[::-1]}, 0.5)
     with pytest.raises(ValueError, match="first run must be 'base'"):
@@ -56,8 +56,8 @@ def test_diagnose_cli_on_a_rendered_split(tiny_split: Path, tmp_path: Path) -> N
     assert all(row["gross"] <= row["failures"] and row["confident"] <= row["failures"] for row in per_object)
     rows = {row["run"]: row for row in result["variants"]["rows"]}
     # No settings over the checkpoint's: the same poses as the base run, instance for instance.
-    assert rows["same"]["ADD(S)-0.1d"] == rows["base"]["ADD(S)-0.1d"]
-    assert rows["oracle (any run)"]["ADD(S)-0.1d"] >= max(rows[k]["ADD(S)-0.1d"] for k in ("base", "same", "seed1"))
+    assert rows["same"]["success"] == rows["base"]["success"]
+    assert rows["oracle (any run)"]["success"] >= max(rows[k]["success"] for k in ("base", "same", "seed1"))
     assert result["variants"]["settings"]["seed1"] == {"seed": 1, "ransac_iterations": 500}
 
 

@@ -7,9 +7,10 @@ Runs `training.evaluate`'s estimator once with the checkpoint's settings and pri
 (ADD(S) >= 0.1 d) by object: how many are gross (>= 0.3 d), how many on instances less than 70 %
 visible, how many confident (>= the checkpoint's threshold), and how many are turned by more than
 120 degrees (a flip, not a drift). With ``--variants`` each named settings set runs too (a
-variant's ``seed`` also redraws the crop voxelisation), and the table says how many instances
-each variant gets right, how many a "retry" policy would (for the instances the base answers
-below ``--retry-below`` confidence: the most confident answer of the base and every variant) and
+variant's ``seed`` also redraws the crop voxelisation). The second table gives each run's
+"success" (the share of instances with ADD(S) < 0.1 d, not the per-object mean that
+`training.evaluate` reports); that of a "retry" policy (where the base answers below
+``--retry-below`` confidence, the most confident answer of the base and every variant); and
 how many any variant gets right (the oracle).
 """
 
@@ -76,12 +77,12 @@ class VariantComparison:
 
     def rows(self) -> list[dict[str, Any]]:
         doubtful = self.confidence[0] < self.retry_below
-        out = [{"run": name, "ADD(S)-0.1d": float(s.mean()), "right where base doubtful": int(s[doubtful].sum()),
+        out = [{"run": name, "success": float(s.mean()), "right where base doubtful": int(s[doubtful].sum()),
                 "doubtful": int(doubtful.sum())} for name, s in zip(self.names, self.success)]
-        out.append({"run": f"retry < {self.retry_below:g}", "ADD(S)-0.1d": float(self.retry_policy().mean()),
+        out.append({"run": f"retry < {self.retry_below:g}", "success": float(self.retry_policy().mean()),
                     "right where base doubtful": int(self.retry_policy()[doubtful].sum()), "doubtful": int(doubtful.sum())})
         oracle = self.success.any(axis=0)
-        out.append({"run": "oracle (any run)", "ADD(S)-0.1d": float(oracle.mean()),
+        out.append({"run": "oracle (any run)", "success": float(oracle.mean()),
                     "right where base doubtful": int(oracle[doubtful].sum()), "doubtful": int(doubtful.sum())})
         return out
 
