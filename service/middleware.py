@@ -111,14 +111,29 @@ class RequestContextMiddleware:
 class BodyLimitMiddleware:
     """Refuses request bodies above `max_bytes` with a JSON 413.
 
-    A declared Content-Length above the limit is refused before the body is read; otherwise the
-    bytes are counted as they stream in (chunked uploads, or a lying Content-Length), and the
-    read that crosses the limit raises `ApiError(413)`, which the app's handler answers.
+    A declared Content-Length above the limit is refused without passing the body to the app;
+    otherwise the bytes are counted as they stream in (chunked uploads, or a lying
+    Content-Length), and the read that crosses the limit raises `ApiError(413)`, which the app's
+    handler answers. Either way the rest of the body is read and dropped first, up to twice the
+    limit in all: a server that closes its socket with unread data makes the kernel reset the
+    connection, and the client may then lose the 413 it was sent (seen in the suite on a busy
+    machine). Bigger bodies are cut off at that point.
     """
 
     def __init__(self, app: ASGIApp, max_bytes: int) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.drain_bytes = 2 * max_bytes
+
+    async def _drain(self, receive: Receive, received: int) -> None:
+        """Read and drop the rest of the body until it ends or `drain_bytes` have come in all."""
+        while received <= self.drain_bytes:
+            message = await receive()
+            if message["type"] != "http.request":
+                return
+            received += len(message.get("body", b""))
+            if not message.get("more_body", False):
+                return
 
     def _too_large(self, size: str) -> ApiError:
         return ApiError(
@@ -135,6 +150,7 @@ class BodyLimitMiddleware:
         declared = _header(scope, b"content-length")
         if declared is not None and declared.strip().isdigit() and int(declared) > self.max_bytes:
             error = self._too_large(declared.strip())
+            await self._drain(receive, 0)
             await _send_json(send, error.status, error.body(), [(b"connection", b"close")])
             return
         received = 0
@@ -145,6 +161,8 @@ class BodyLimitMiddleware:
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_bytes:
+                    if message.get("more_body", False):
+                        await self._drain(receive, received)
                     raise self._too_large(f"over {received}")
             return message
 
