@@ -25,8 +25,8 @@ from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
 from fcgf6d.geometry import backproject  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
-from training.baseline_fpfh import fpfh_pose  # noqa: E402
 from records import record, write_records  # noqa: E402
+from training.baseline_fpfh import fpfh_pose  # noqa: E402
 from training.bop import BopSplit  # noqa: E402
 from training.evaluate import EvalReport, evaluate_bundle, gt_box, load_bundle_from_store, score_instance, summarise  # noqa: E402
 
