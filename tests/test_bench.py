@@ -59,7 +59,7 @@ def test_check_records_names_the_bad_record() -> None:
 
 
 def test_registration_bench_compares_both_backends(tmp_path: Path) -> None:
-    records = _run_bench("registration.py", "--objects", "1", "--trials", "2", "--iterations", "300",
+    records = _run_bench("registration.py", "--models", str(LMO_MODELS), "--objects", "1", "--trials", "2", "--iterations", "300",
                          "--pairs", "300", "--inlier-ratios", "0.5", "--devices", "cpu", "--repeats", "1",
                          "--threads", "1", out=tmp_path / "r.json")
     success = _by_metric(records, "success_rate")
@@ -86,7 +86,7 @@ def test_synth_bench_counts_frames(tmp_path: Path) -> None:
 
 
 def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
-    records = _run_bench("latency.py", "--objects", "1", "--scene-points", "2000", "--frames", "1", "--repeats", "1",
+    records = _run_bench("latency.py", "--models-dir", str(LMO_MODELS), "--objects", "1", "--scene-points", "2000", "--frames", "1", "--repeats", "1",
                          "--size", "320x240", "--devices", "cpu", "--threads", "1", "--prior", "gt",
                          out=tmp_path / "l.json")
     p50 = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
