@@ -177,7 +177,6 @@ def main() -> int:
     args = ARGS or _parse()
     records = run(args)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_records(args.json, records)
     return 0
 

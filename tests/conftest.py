@@ -244,6 +244,18 @@ def rendered_frames(lmo_catalogue) -> list[RenderedFrame]:
     return _render(lmo_catalogue, count=3, seed=7)
 
 
+@pytest.fixture(scope="session")
+def one_frame_split(tmp_path_factory) -> Path:
+    """A BOP split on disk of one full-size rendered frame (seed 4243), for the CLIs that read one."""
+    from training.synth.config import SynthConfig
+    from training.synth.writer import render_split
+
+    out = tmp_path_factory.mktemp("one_frame") / "split"
+    render_split(LMO_MODELS, out, scenes=1, seed=4243, cfg=SynthConfig.model_validate({"frames_per_scene": 1}),
+                 workers=1, progress=False)
+    return out
+
+
 # ------------------------------------------------------------------------------ live servers
 
 

@@ -94,13 +94,8 @@ def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
     assert p50["total_ms_p50"] >= p50["network_ms_p50"] > 0
 
 
-def test_accuracy_bench_runs_both_methods_on_a_rendered_split(tmp_path: Path) -> None:
-    from training.synth.config import SynthConfig
-    from training.synth.writer import render_split
-
-    cfg = SynthConfig.model_validate({"frames_per_scene": 1})
-    render_split(LMO_MODELS, tmp_path / "split", scenes=1, seed=4243, cfg=cfg, workers=1, progress=False)
-    records = _run_bench("accuracy.py", "--split", str(tmp_path / "split"), "--model", "lmo@production",
+def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: Path, tmp_path: Path) -> None:
+    records = _run_bench("accuracy.py", "--split", str(one_frame_split), "--model", "lmo@production",
                          "--prior", "gt", "--max-frames", "1", "--threads", "1", out=tmp_path / "a.json")
     add = _by_metric(records, "ADD(S)-0.1d")
     assert {r["params"]["method"] for r in add} == {"fcgf6d", "fpfh_ransac_icp"}

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from paths import LMO_MODELS
 from training.diagnose import compare_variants, main
 from training.evaluate import PoseRecord
 
@@ -33,21 +32,10 @@ def test_retry_policy_takes_the_most_confident_answer_only_where_the_base_doubts
         compare_variants({"other": other}, 0.5)
 
 
-@pytest.fixture(scope="module")
-def tiny_split(tmp_path_factory) -> Path:
-    from training.synth.config import SynthConfig
-    from training.synth.writer import render_split
-
-    out = tmp_path_factory.mktemp("diagnose") / "split"
-    render_split(LMO_MODELS, out, scenes=1, seed=4244, cfg=SynthConfig.model_validate({"frames_per_scene": 1}),
-                 workers=1, progress=False)
-    return out
-
-
-def test_diagnose_cli_on_a_rendered_split(tiny_split: Path, tmp_path: Path) -> None:
+def test_diagnose_cli_on_a_rendered_split(one_frame_split: Path, tmp_path: Path) -> None:
     out = tmp_path / "diagnose.json"
     variants = {"same": {}, "seed1": {"seed": 1, "ransac_iterations": 500}}
-    assert main(["--split", str(tiny_split), "--variants", json.dumps(variants), "--json", str(out)]) == 0
+    assert main(["--split", str(one_frame_split), "--variants", json.dumps(variants), "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     failures = {row["object"]: row for row in result["failures"]}
     per_object = [row for name, row in failures.items() if name != "all"]
@@ -61,10 +49,10 @@ def test_diagnose_cli_on_a_rendered_split(tiny_split: Path, tmp_path: Path) -> N
     assert result["variants"]["settings"]["seed1"] == {"seed": 1, "ransac_iterations": 500}
 
 
-def test_diagnose_refuses_bad_variants(tiny_split: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_diagnose_refuses_bad_variants(one_frame_split: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for bad, message in (('{"base": {}}', "'base' is the checkpoint's"), ('{"x": {"hypotheses": 0}}', "hypotheses"),
                          ('[1]', "want")):
         with pytest.raises(SystemExit) as exc:
-            main(["--split", str(tiny_split), "--variants", bad])
+            main(["--split", str(one_frame_split), "--variants", bad])
         assert exc.value.code == 2
         assert message in capsys.readouterr().err

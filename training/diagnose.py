@@ -76,15 +76,12 @@ class VariantComparison:
         return np.where(self.confidence[0] < self.retry_below, best, self.success[0])
 
     def rows(self) -> list[dict[str, Any]]:
+        """One row per run, then the retry policy and the oracle."""
         doubtful = self.confidence[0] < self.retry_below
-        out = [{"run": name, "success": float(s.mean()), "right where base doubtful": int(s[doubtful].sum()),
-                "doubtful": int(doubtful.sum())} for name, s in zip(self.names, self.success)]
-        out.append({"run": f"retry < {self.retry_below:g}", "success": float(self.retry_policy().mean()),
-                    "right where base doubtful": int(self.retry_policy()[doubtful].sum()), "doubtful": int(doubtful.sum())})
-        oracle = self.success.any(axis=0)
-        out.append({"run": "oracle (any run)", "success": float(oracle.mean()),
-                    "right where base doubtful": int(oracle[doubtful].sum()), "doubtful": int(doubtful.sum())})
-        return out
+        outcomes = [*zip(self.names, self.success), (f"retry < {self.retry_below:g}", self.retry_policy()),
+                    ("oracle (any run)", self.success.any(axis=0))]
+        return [{"run": name, "success": float(s.mean()), "right where base doubtful": int(s[doubtful].sum()),
+                 "doubtful": int(doubtful.sum())} for name, s in outcomes]
 
 
 def compare_variants(runs: dict[str, list[PoseRecord]], retry_below: float) -> VariantComparison:
