@@ -141,6 +141,8 @@ def test_evaluate_cli_applies_estimator_overrides_and_refuses_bad_ones(tmp_path,
     tuned = ModelStore(default_root()).read_manifest(REF)["estimator"]
     assert report["estimator"] == {**report["estimator"], **tuned, "ransac_iterations": 400, "hypotheses": 2}
     assert report["rows"][-1]["object"] == "mean" and len(report["records"]) >= 2
+    # Unseen matches are a part of the wrong ones.
+    assert all(0.0 <= r["unseen_share"] <= 1.0 - r["inlier_ratio"] + 1e-9 for r in report["records"])
     assert "| mean |" in capsys.readouterr().out
     for bad, message in [("[1]", "not a JSON object"), ("{bad", "Expecting"), ('{"ransac_iters": 5}', "ransac_iters")]:
         with pytest.raises(SystemExit) as exit_info:

@@ -111,6 +111,28 @@ def test_infonce_masks_near_positives_and_uses_extra_scene_negatives() -> None:
     assert fs.grad is not None and torch.isfinite(fs.grad).all()
 
 
+def test_infonce_object_negatives_reach_unmatched_object_voxels() -> None:
+    # Object voxels 4-7 have no scene match (the side the camera does not see). Voxel 4 carries
+    # the same feature as voxel 0, whose scene match is scene voxel 0: only object negatives
+    # drawn beyond the matched ones let the loss see that scene voxel 0 cannot tell them apart.
+    n_matched, n_obj = 4, 8
+    fo = torch.eye(n_obj) * 10.0
+    fo[4] = fo[0]
+    full = _pair(fo, fo.clone(), n_obj, radius=1.0)
+    pair = LossPair(fo, fo[:n_matched].clone(), full.obj_points_mm, full.scene_points_mm[:n_matched],
+                    full.positives[:n_matched], 1.0, 1.0)
+    base = infonce_loss([pair], LossConfig(kind="infonce"), torch.Generator()).parts
+    assert base["nce_s2o"] < 1e-3
+    cfg = LossConfig(kind="infonce", infonce_object_negatives=n_obj)
+    with_neg = infonce_loss([pair], cfg, torch.Generator().manual_seed(0)).parts
+    # Scene voxel 0 splits its softmax between object voxels 0 and 4: log 2, shared over 4 rows.
+    assert with_neg["nce_s2o"] == pytest.approx(np.log(2) / n_matched, rel=1e-3)
+    assert with_neg["nce_o2s"] == pytest.approx(base["nce_o2s"])
+    # The same object voxel near the anchor's true match is a near-positive and stays masked.
+    pair.obj_points_mm[4] = pair.obj_points_mm[0] + 0.5
+    assert infonce_loss([pair], cfg, torch.Generator().manual_seed(0)).parts["nce_s2o"] < 1e-3
+
+
 def test_batch_without_positives_gives_zero_with_graph() -> None:
     fo = torch.randn(10, 8, requires_grad=True)
     pair = LossPair(fo, torch.randn(12, 8), torch.rand(10, 3), torch.rand(12, 3),

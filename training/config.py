@@ -110,6 +110,12 @@ class LossConfig(_Section):
     infonce_scene_negatives: int = Field(
         0, ge=0, description="InfoNCE: extra random scene voxels as object->scene negatives"
     )
+    infonce_object_negatives: int = Field(
+        0,
+        ge=0,
+        description="InfoNCE: extra random object voxels (matched or not, e.g. the hidden side) as "
+        "scene->object negatives",
+    )
     chunk_elements: int = Field(1 << 22, ge=1024, description="distance-matrix elements held at once")
 
 

@@ -22,10 +22,10 @@ import torch
 from fcgf6d.bundle import ModelBundle, ObjectEntry, load_bundle_from_store
 from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator
 from fcgf6d.estimator_config import parse_estimator_settings
-from fcgf6d.matching import mutual_nearest
 from fcgf6d.metrics import add_or_adds, adds, adds_auc, format_table, rre_deg, rte_mm
 from model_store import ModelStore, default_root
 from training.bop import BopInstance, BopSplit
+from training.validation import correct_match_share
 
 __all__ = ["EvalReport", "PoseRecord", "evaluate_bundle", "gt_box", "load_bundle_from_store", "main", "score_instance", "summarise"]
 
@@ -50,6 +50,9 @@ class PoseRecord:
     inlier_ratio: float  # share of mutual feature matches within tau1 after the GT transform
     time_ms: float
     evidence: list[float] = field(default_factory=list)  # the confidence model's inputs
+    # Share of those matches that are wrong, to an object point the camera does not see
+    # (training.validation.correct_match_share).
+    unseen_share: float = 0.0
 
 
 @dataclass
@@ -79,6 +82,7 @@ def evaluate_bundle(
     min_visib_fract: float = 0.1,
     fmr_tau1_voxels: float = 5.0,
     fmr_tau2: float = 0.05,
+    unseen_voxels: float = 2.0,
     progress: bool = False,
     refine: bool = False,
 ) -> EvalReport:
@@ -88,6 +92,8 @@ def evaluate_bundle(
         prior: "gt" gives the estimator each object's ground-truth visible box as a detection
             prior (the paper's "with detections" setting, with a perfect detector).
         fmr_tau1_voxels, fmr_tau2: FMR thresholds (inlier distance in voxels, inlier share).
+        unseen_voxels: a wrong match whose model point is farther than this from every scene
+            point in the instance's visible mask counts as unseen (`PoseRecord.unseen_share`).
     """
     estimator = PoseEstimator(bundle, cfg)
     reader = BopSplit(split)
@@ -127,19 +133,18 @@ def evaluate_bundle(
             crop = crops.get((inst.obj_id, box)) if box else None
             points_mm, pixels, cloud_feats = crop if crop else (scene.points_mm, scene.pixels, feats.whole)
             in_mask = inst.mask_visib[pixels[:, 0], pixels[:, 1]]
-            ratio = 0.0
+            ratio = unseen = 0.0
             if in_mask.sum() >= 3:
                 idx = np.flatnonzero(in_mask)
-                pairs = mutual_nearest(entry.features, cloud_feats[torch.as_tensor(idx, device=cloud_feats.device)]).cpu().numpy()
-                if len(pairs):
-                    src = model_points[pairs[:, 0]] @ R_gt.T + t_gt
-                    dist = np.linalg.norm(src - points_mm[idx[pairs[:, 1]]], axis=1)
-                    ratio = float(np.mean(dist < fmr_tau1_voxels * voxel))
+                ratio, _, unseen = correct_match_share(
+                    entry.features, cloud_feats[torch.as_tensor(idx, device=cloud_feats.device)],
+                    model_points @ R_gt.T + t_gt, points_mm[idx], fmr_tau1_voxels * voxel, unseen_voxels * voxel,
+                )
             pose = poses[0] if poses else None
             rec = score_instance(
                 sample.scene_id, sample.im_id, inst, entry, pose.R if pose else None, pose.t if pose else None,
                 pose.confidence if pose else 0.0, ratio, shared_ms / len(instances) + solve_ms,
-                list(pose.evidence) if pose else [],
+                list(pose.evidence) if pose else [], unseen,
             )
             records.append(rec)
     report = summarise(bundle, records, fmr_tau2)
@@ -158,12 +163,13 @@ def score_instance(
     inlier_ratio: float,
     time_ms: float,
     evidence: list[float] | None = None,
+    unseen_share: float = 0.0,
 ) -> PoseRecord:
     """Score one estimated pose (R, t; None when none was returned) against a GT instance."""
     R_gt, t_gt = np.asarray(inst.R, np.float64), np.asarray(inst.t, np.float64).reshape(3)
     if R is None or t is None:
         return PoseRecord(scene_id, im_id, inst.obj_id, float(inst.visib_fract), False, float("inf"), float("inf"),
-                          False, float("nan"), float("nan"), 0.0, inlier_ratio, time_ms)
+                          False, float("nan"), float("nan"), 0.0, inlier_ratio, time_ms, unseen_share=unseen_share)
     model_points = entry.points_mm.cpu().numpy().astype(np.float64)
     err_s = adds(model_points, R_gt, t_gt, R, t)
     err = add_or_adds(model_points, R_gt, t_gt, R, t, entry.symmetric)
@@ -172,7 +178,7 @@ def score_instance(
     return PoseRecord(
         scene_id, im_id, inst.obj_id, float(inst.visib_fract), True, float(err_s), float(err),
         bool(err < 0.1 * entry.diameter_mm), float(rre_deg(R_gt, R, symmetries)), float(rte_mm(t_gt, t)),
-        float(confidence), inlier_ratio, time_ms, list(evidence or []),
+        float(confidence), inlier_ratio, time_ms, list(evidence or []), unseen_share,
     )
 
 
@@ -193,12 +199,13 @@ def summarise(bundle: ModelBundle, records: list[PoseRecord], fmr_tau2: float = 
                 "RTE mm (median)": float(np.median([r.rte_mm for r in found])) if found else float("nan"),
                 "FMR": float(np.mean([r.inlier_ratio >= fmr_tau2 for r in mine])),
                 "inlier ratio": float(np.mean([r.inlier_ratio for r in mine])),
+                "unseen share": float(np.mean([r.unseen_share for r in mine])),
                 "ms/object": float(np.mean([r.time_ms for r in mine])),
             }
         )
     summary: dict[str, float] = {}
     if rows:
-        for key in ("ADD(S)-0.1d", "ADD-S AUC", "FMR", "inlier ratio", "ms/object"):
+        for key in ("ADD(S)-0.1d", "ADD-S AUC", "FMR", "inlier ratio", "unseen share", "ms/object"):
             summary[key] = float(np.mean([row[key] for row in rows]))
         summary["instances"] = float(len(records))
         rows.append({"object": "mean", "id": -1, "instances": len(records), **{k: v for k, v in summary.items() if k != "instances"},

@@ -70,7 +70,8 @@ def _distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _scene_candidates(n: int, k: int, generator: torch.Generator, device: torch.device) -> torch.Tensor:
-    """(min(n, k),) int64 random scene voxel indices (the paper's 10,000 negative candidates)."""
+    """(min(n, k),) int64 random voxel indices out of n (the paper's 10,000 scene negative
+    candidates; also the InfoNCE extra negatives on either side)."""
     if k >= n:
         return torch.arange(n, device=device)
     return torch.randperm(n, generator=generator)[:k].to(device)
@@ -159,7 +160,8 @@ def infonce_loss(pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Ge
     Logits are -||f_o - f_s||^2 / (2 T): for unit features this is cos / T up to a constant, so
     training and the service's L2 nearest-neighbour matching agree. Object -> scene rows compete
     against the other matched scene voxels plus `cfg.infonce_scene_negatives` random scene voxels;
-    scene -> object rows against the other matched object voxels. Candidates inside the safety
+    scene -> object rows against the other matched object voxels plus
+    `cfg.infonce_object_negatives` random object voxels. Candidates inside the safety
     radius of the anchor's true match (near-positives) are masked out.
     """
     if not pairs:
@@ -188,11 +190,18 @@ def infonce_loss(pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Ge
         target = torch.arange(n_pos, device=a.device)
         losses_o2s.append(F.cross_entropy(logits, target, reduction="none"))
         accuracy.append((logits.argmax(1) == target).float())
-        # Scene -> object: matched object voxels.
-        logits = -squared_distances(b, a) / (2.0 * cfg.temperature)
-        near = squared_distances(pair.obj_points_mm[i].double(), pair.obj_points_mm[i].double())
-        near = (near <= pair.radius_obj_mm**2 + 1e-6) | (i[:, None] == i[None, :])
-        near &= ~eye
+        # Scene -> object: matched object voxels, then extra random object voxels. Only the extra
+        # ones reach the side the camera does not see: without them nothing keeps a scene voxel
+        # away from the hidden side's features, and mutual matching over the whole object model
+        # then pairs it with a point there (the flipped poses of near-symmetric objects).
+        rows = i
+        if cfg.infonce_object_negatives > 0:
+            extra = _scene_candidates(fo.shape[0], cfg.infonce_object_negatives, generator, fo.device)
+            rows = torch.cat([i, extra])
+        logits = -squared_distances(b, fo[rows]) / (2.0 * cfg.temperature)
+        near = squared_distances(pair.obj_points_mm[i].double(), pair.obj_points_mm[rows].double())
+        near = (near <= pair.radius_obj_mm**2 + 1e-6) | (i[:, None] == rows[None, :])
+        near[:, :n_pos] &= ~eye
         logits = logits.masked_fill(near, float("-inf"))
         losses_s2o.append(F.cross_entropy(logits, target, reduction="none"))
     like = pairs[0].obj_feats

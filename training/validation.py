@@ -26,15 +26,17 @@ __all__ = ["MatchScore", "chance_share", "correct_match_share", "pair_features",
 
 @dataclass(frozen=True)
 class MatchScore:
-    """Mean over pairs of the correct-match share, of its chance level, and matches per pair."""
+    """Mean over pairs of the correct-match share, of its chance level, of the unseen share
+    (`correct_match_share`), and matches per pair."""
 
     share: float
     chance: float
     matches: float
     pairs: int
+    unseen: float = 0.0
 
     def as_dict(self, prefix: str = "val_") -> dict[str, float]:
-        return {f"{prefix}share": self.share, f"{prefix}chance": self.chance,
+        return {f"{prefix}share": self.share, f"{prefix}chance": self.chance, f"{prefix}unseen": self.unseen,
                 f"{prefix}matches": self.matches, f"{prefix}pairs": float(self.pairs)}
 
 
@@ -44,21 +46,30 @@ def correct_match_share(
     obj_points_cam: np.ndarray,
     scene_points_mm: np.ndarray,
     tau_mm: float,
-) -> tuple[float, int]:
-    """Share of mutual-NN feature matches within `tau_mm` after the GT transform.
+    unseen_mm: float | None = None,
+) -> tuple[float, int, float]:
+    """Share of mutual-NN feature matches within `tau_mm` after the GT transform, and the share
+    of wrong ones whose object point is *unseen*: farther than `unseen_mm` (default `tau_mm`)
+    from every scene point, on the object's far side or under an occluder, where no scene point
+    can be its match. Those are the matches that turn a pose over (the flips of near-symmetric
+    objects). The unseen share is at most 1 - the correct share.
 
     Args:
         obj_feats: (M, F), scene_feats: (N, F) features.
         obj_points_cam: (M, 3) object points moved into the camera frame by the GT pose, mm.
         scene_points_mm: (N, 3) scene points, mm.
     Returns:
-        (share, number of mutual matches); share is 0 with no match.
+        (share, number of mutual matches, unseen share); both shares are 0 with no match.
     """
     pairs = mutual_nearest(obj_feats.float(), scene_feats.float()).cpu().numpy()
     if pairs.shape[0] == 0:
-        return 0.0, 0
-    err = np.linalg.norm(obj_points_cam[pairs[:, 0]] - scene_points_mm[pairs[:, 1]], axis=1)
-    return float((err < tau_mm).mean()), int(pairs.shape[0])
+        return 0.0, 0, 0.0
+    matched_cam = obj_points_cam[pairs[:, 0]]
+    err = np.linalg.norm(matched_cam - scene_points_mm[pairs[:, 1]], axis=1)
+    nearest_scene_mm, _ = cKDTree(scene_points_mm).query(matched_cam)
+    correct = err < tau_mm
+    unseen = ~correct & (nearest_scene_mm > (tau_mm if unseen_mm is None else unseen_mm))
+    return float(correct.mean()), int(pairs.shape[0]), float(unseen.mean())
 
 
 def chance_share(obj_points_cam: np.ndarray, scene_points_mm: np.ndarray, tau_mm: float) -> float:
@@ -106,16 +117,18 @@ def score_pairs(
     was_training = model.training
     model.eval()
     tau = tau1_voxels * voxel_mm
-    shares, chances, matches = [], [], []
+    shares, chances, matches, unseen = [], [], [], []
     try:
         for start in range(0, len(pairs), batch_size):
             chunk = pairs[start : start + batch_size]
             for pair, (fo, fs) in zip(chunk, pair_features(model, chunk, device, normalize, autocast), strict=True):
                 obj_cam = transform_points(pair.obj_points_mm.astype(np.float64), pair.R, pair.t)
-                share, n = correct_match_share(fo, fs, obj_cam, pair.scene_points_mm, tau)
+                share, n, unseen_share = correct_match_share(fo, fs, obj_cam, pair.scene_points_mm, tau)
                 shares.append(share)
+                unseen.append(unseen_share)
                 matches.append(n)
                 chances.append(chance_share(obj_cam, pair.scene_points_mm, tau))
     finally:
         model.train(was_training)
-    return MatchScore(float(np.mean(shares)), float(np.mean(chances)), float(np.mean(matches)), len(pairs))
+    return MatchScore(float(np.mean(shares)), float(np.mean(chances)), float(np.mean(matches)), len(pairs),
+                      float(np.mean(unseen)))
