@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -110,6 +111,7 @@ class PoseEstimator:
             # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
             # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
             crops = [c for det in detections if (c := self._crop(points, colors, pixels, None, det, crop_rng)) is not None]
+        crop_source = (points, colors, pixels) if crops and self.cfg.recentre else None
         wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
         has_whole = not (wanted is not None and crops and wanted <= {c.object_id for c in crops})
         if has_whole:
@@ -128,6 +130,7 @@ class PoseEstimator:
             K=np.asarray(frame.K, dtype=np.float64),
             crops=crops,
             has_whole=has_whole,
+            crop_source=crop_source,
         )
         if pre.crop_factor is not None and pre.crop_resolution == "sampled":
             source = (prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)
@@ -137,11 +140,12 @@ class PoseEstimator:
 
     def _crop(
         self, points_mm: np.ndarray, colors: np.ndarray, pixels: np.ndarray, coords: np.ndarray | None,
-        det: Detection, rng: np.random.Generator,
+        det: Detection, rng: np.random.Generator, centre: np.ndarray | None = None,
     ) -> SceneCrop | None:
-        """The points of (points_mm, colors, pixels) within crop_factor x diameter of the median of
-        those inside the detection box. coords None: voxelise them at Q (at most V_S voxels), as
-        training did; else they are voxels already, with these coordinates."""
+        """The points of (points_mm, colors, pixels) within crop_factor x diameter of `centre`
+        (default: the median of those inside the detection box). coords None: voxelise them at Q
+        (at most V_S voxels), as training did; else they are voxels already, with these
+        coordinates."""
         pre = self.bundle.preprocess
         entry = self.bundle.objects.get(int(det.object_id))
         in_box = points_in_boxes(pixels, [det.bbox])
@@ -149,7 +153,7 @@ class PoseEstimator:
             return None
         # The median of the box's points lands on the object when it fills most of its box,
         # which a detector's box does; training centred its crops on the true centre.
-        centre = np.median(points_mm[in_box], axis=0)
+        centre = np.median(points_mm[in_box], axis=0) if centre is None else centre
         radius = float(pre.crop_factor) * entry.diameter_mm
         inside = np.flatnonzero(((points_mm - centre) ** 2).sum(1) <= radius**2)
         if coords is None:
@@ -163,18 +167,8 @@ class PoseEstimator:
     def scene_features(self, scenes: Sequence[PreparedScene]) -> list[SceneFeatures]:
         """ONE network pass for several prepared frames and their detection crops (each a cloud
         of the sparse batch); returns each frame's features on the device."""
-        use_rgb = self.bundle.preprocess.use_rgb
         clouds = [cloud for scene in scenes for cloud in [scene, *scene.crops] if len(cloud.coords)]
-        feats: list[torch.Tensor] = []
-        if clouds:
-            coords = [cloud.coords for cloud in clouds]
-            feats_in = [cloud.colors if use_rgb else np.ones((len(cloud.colors), 1), np.float32) for cloud in clouds]
-            with torch.inference_mode():
-                feats = compute_features(
-                    self.bundle.scene_net, coords, feats_in, self.bundle.device, autocast=self.bundle.device.type == "cuda"
-                )
-            if self.bundle.preprocess.normalize_features:
-                feats = [torch.nn.functional.normalize(f.float(), dim=1) for f in feats]
+        feats = self._cloud_features(clouds)
         # Empty clouds (a scene prepared without its whole-scene sample) get (0, F) features.
         by_cloud = {id(cloud): f for cloud, f in zip(clouds, feats)}
         dim = next(iter(self.bundle.objects.values())).features.shape[1]
@@ -183,6 +177,21 @@ class PoseEstimator:
             SceneFeatures(whole=by_cloud.get(id(scene), empty), crops=[by_cloud.get(id(c), empty) for c in scene.crops])
             for scene in scenes
         ]
+
+    def _cloud_features(self, clouds: Sequence[PreparedScene | SceneCrop]) -> list[torch.Tensor]:
+        """The scene network's features of each non-empty cloud, one sparse batch, on the device."""
+        if not clouds:
+            return []
+        use_rgb = self.bundle.preprocess.use_rgb
+        feats_in = [cloud.colors if use_rgb else np.ones((len(cloud.colors), 1), np.float32) for cloud in clouds]
+        with torch.inference_mode():
+            feats = compute_features(
+                self.bundle.scene_net, [cloud.coords for cloud in clouds], feats_in, self.bundle.device,
+                autocast=self.bundle.device.type == "cuda",
+            )
+        if self.bundle.preprocess.normalize_features:
+            feats = [torch.nn.functional.normalize(f.float(), dim=1) for f in feats]
+        return feats
 
     def solve(
         self,
@@ -229,7 +238,7 @@ class PoseEstimator:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
 
         def solve_one(entry: ObjectEntry) -> tuple[list[PoseResult], dict[str, float]]:
-            own = {"registration": 0.0, "refine": 0.0}
+            own = {"registration": 0.0, "refine": 0.0, "recentre": 0.0}
             return self._solve_object(scene, scene_feats, entry, boxes.get(entry.id), max_instances, min_confidence, refine, own), own
 
         workers = min(self.cfg.solve_threads, len(entries))
@@ -238,7 +247,7 @@ class PoseEstimator:
                 outcomes = list(pool.map(solve_one, entries))
         else:
             outcomes = [solve_one(entry) for entry in entries]
-        timings = {"registration": 0.0, "refine": 0.0}  # summed over objects (threads overlap)
+        timings = {"registration": 0.0, "refine": 0.0, "recentre": 0.0}  # summed over objects (threads overlap)
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry, (found, own) in zip(entries, outcomes):
@@ -249,20 +258,22 @@ class PoseEstimator:
                 not_found.append(entry.id)
         if not refine:
             timings.pop("refine")
+        if not self.cfg.recentre:
+            timings.pop("recentre")
         return poses, not_found, timings
 
     def _search_regions(
         self, scene: PreparedScene, scene_feats: SceneFeatures, entry: ObjectEntry, boxes: list[tuple[float, float, float, float]] | None
-    ) -> list[tuple[np.ndarray, torch.Tensor]]:
-        """(scene points (C, 3) mm, their features (C, F)) to match the object against: the in-box
-        points of its detection crops when the checkpoint uses crops, else the whole scene's points
-        inside its boxes (or all of them)."""
+    ) -> list[tuple[np.ndarray, torch.Tensor, SceneCrop | None]]:
+        """(scene points (C, 3) mm, their features (C, F), the crop or None) to match the object
+        against: the in-box points of its detection crops when the checkpoint uses crops, else the
+        whole scene's points inside its boxes (or all of them)."""
         crops = [(scene.crops[i], scene_feats.crops[i]) for i in _crops_of(scene, entry.id, boxes)]
         if crops:
-            return [(c.points_mm[c.in_box], f[torch.as_tensor(np.flatnonzero(c.in_box), device=f.device)]) for c, f in crops]
+            return [_in_box(c, f) for c, f in crops]
         rows = np.arange(len(scene.points_mm)) if not boxes else np.flatnonzero(points_in_boxes(scene.pixels, boxes))
         whole = scene_feats.whole
-        return [(scene.points_mm[rows], whole[torch.as_tensor(rows, device=whole.device)])]
+        return [(scene.points_mm[rows], whole[torch.as_tensor(rows, device=whole.device)], None)]
 
     def _solve_object(
         self,
@@ -291,41 +302,20 @@ class PoseEstimator:
             # The batched torch RANSAC runs where the network runs (the GPU when there is one).
             device=self.bundle.device.type if self.cfg.registration_backend == "torch" else None,
         )
+        search = _Search(entry, obj_points, obj_normals, spacing, reg_cfg, refine, timings)
         results: list[PoseResult] = []
-        for region_mm, feats in self._search_regions(scene, scene_feats, entry, boxes):
+        for region_mm, feats, crop in self._search_regions(scene, scene_feats, entry, boxes):
             # Region points no accepted pose explains yet (regions of two boxes may overlap).
             active = np.ones(len(region_mm), bool)
             for posed in accepted:
                 active &= ~_points_near(region_mm, posed, removal_mm)
+            first_here = len(results)
             while len(results) < max_instances:
-                start = time.perf_counter()
                 scene_idx = np.flatnonzero(active)
-                if len(scene_idx) < 3:
+                best = self._search(scene, region_mm, feats, scene_idx, search)
+                if best is None:
                     break
-                sub_feats = feats[torch.as_tensor(scene_idx, device=feats.device)]
-                pairs = mutual_nearest(entry.features, sub_feats, budget_mb=self.cfg.matching_budget_mb, top_k=self.cfg.matching_top_k)
-                pairs = pairs.cpu().numpy()
-                candidates = register_hypotheses(obj_points, region_mm[scene_idx].astype(np.float64), pairs, reg_cfg)
-                # Verification (timed with the registration it completes): of the candidate poses,
-                # the one the depth image supports best; with refine, ICP polishes the most
-                # confident few and the best of those wins.
-                scored = (
-                    [self._score(scene, reg, reg.R, reg.t, obj_points, obj_normals, spacing, len(pairs)) for reg in candidates]
-                    if candidates[0].ok else []
-                )
-                timings["registration"] += (time.perf_counter() - start) * 1e3
-                if not scored:
-                    break
-                if refine:
-                    order = sorted(range(len(scored)), key=lambda i: -scored[i][0])[: self.cfg.refine_hypotheses]
-                    start = time.perf_counter()
-                    scored = [
-                        self._score(scene, candidates[i], *self._refine(scene, obj_points, obj_normals, scored[i][1], scored[i][2]),
-                                    obj_points, obj_normals, spacing, len(pairs))
-                        for i in order
-                    ]
-                    timings["refine"] += (time.perf_counter() - start) * 1e3
-                confidence, R, t, features, inlier_count = max(scored, key=lambda c: c[0])
+                confidence, R, t, features, inlier_count = best
                 if confidence < min_confidence or (results and confidence < self.instance_threshold):
                     break
                 results.append(
@@ -338,7 +328,64 @@ class PoseEstimator:
                 posed = obj_points @ np.asarray(R).T + np.asarray(t)
                 accepted.append(posed)
                 active[scene_idx[_points_near(region_mm[scene_idx], posed, removal_mm)]] = False
+            if self.cfg.recentre and crop is not None and scene.crop_source is not None and len(results) > first_here:
+                start = time.perf_counter()
+                better = self._recentred(scene, crop, results[first_here], search)
+                if better is not None and better.confidence > results[first_here].confidence:
+                    results[first_here] = better
+                    accepted[first_here] = obj_points @ better.R.T + better.t
+                timings["recentre"] += (time.perf_counter() - start) * 1e3
         return results
+
+    def _search(
+        self, scene: PreparedScene, region_mm: np.ndarray, feats: torch.Tensor, scene_idx: np.ndarray, search: _Search,
+    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None:
+        """Match the object against the region's points `scene_idx`, register, verify: the most
+        confident (confidence, R, t, evidence, inliers), or None when there is no pose."""
+        if len(scene_idx) < 3:
+            return None
+        start = time.perf_counter()
+        sub_feats = feats[torch.as_tensor(scene_idx, device=feats.device)]
+        pairs = mutual_nearest(search.entry.features, sub_feats, budget_mb=self.cfg.matching_budget_mb, top_k=self.cfg.matching_top_k)
+        pairs = pairs.cpu().numpy()
+        candidates = register_hypotheses(search.obj_points, region_mm[scene_idx].astype(np.float64), pairs, search.reg_cfg)
+        # Verification (timed with the registration it completes): of the candidate poses, the one
+        # the depth image supports best; with refine, ICP polishes the most confident few and the
+        # best of those wins.
+        args = (search.obj_points, search.obj_normals, search.spacing_mm, len(pairs))
+        scored = [self._score(scene, reg, reg.R, reg.t, *args) for reg in candidates] if candidates[0].ok else []
+        search.timings["registration"] += (time.perf_counter() - start) * 1e3
+        if not scored:
+            return None
+        if search.refine:
+            order = sorted(range(len(scored)), key=lambda i: -scored[i][0])[: self.cfg.refine_hypotheses]
+            start = time.perf_counter()
+            scored = [
+                self._score(scene, candidates[i], *self._refine(scene, search.obj_points, search.obj_normals, scored[i][1], scored[i][2]), *args)
+                for i in order
+            ]
+            search.timings["refine"] += (time.perf_counter() - start) * 1e3
+        return max(scored, key=lambda c: c[0])
+
+    def _recentred(self, scene: PreparedScene, crop: SceneCrop, pose: PoseResult, search: _Search) -> PoseResult | None:
+        """The pose found again in a crop of the same box centred on `pose`'s posed model (its
+        bounding-box centre, where training centred its crops), or None when there is none."""
+        lo, hi = search.obj_points.min(0), search.obj_points.max(0)
+        centre = pose.R @ (0.5 * (lo + hi)) + pose.t
+        rng = np.random.default_rng(self.cfg.seed)  # the same crop for the same pose, whatever ran before
+        assert scene.crop_source is not None
+        new = self._crop(*scene.crop_source, None, Detection(crop.object_id, crop.bbox), rng, centre=centre)
+        if new is None or not new.in_box.any():
+            return None
+        region_mm, feats, _ = _in_box(new, self._cloud_features([new])[0])
+        best = self._search(scene, region_mm, feats, np.arange(len(region_mm)), search)
+        if best is None:
+            return None
+        confidence, R, t, features, inlier_count = best
+        return PoseResult(
+            pose.object_id, pose.object_name, pose.instance, np.asarray(R, np.float64), np.asarray(t, np.float64),
+            confidence, int(inlier_count), tuple(float(v) for v in features),
+        )
 
     def _score(
         self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray,
@@ -379,6 +426,25 @@ class PoseEstimator:
         timings = {"preprocess": scene.timings_ms["preprocess"], "network": network_ms, **timings}
         timings["total"] = sum(timings.values())
         return EstimateResult(poses=poses, not_found=not_found, timings_ms=timings)
+
+
+@dataclass
+class _Search:
+    """What every search for one object shares: its model arrays, the RANSAC settings, whether
+    to refine, and the timings it adds to (ms)."""
+
+    entry: ObjectEntry
+    obj_points: np.ndarray
+    obj_normals: np.ndarray
+    spacing_mm: float
+    reg_cfg: RegistrationConfig
+    refine: bool
+    timings: dict[str, float]
+
+
+def _in_box(crop: SceneCrop, feats: torch.Tensor) -> tuple[np.ndarray, torch.Tensor, SceneCrop]:
+    """The crop's in-box points (C', 3) mm and their features (C', F): the points matched."""
+    return crop.points_mm[crop.in_box], feats[torch.as_tensor(np.flatnonzero(crop.in_box), device=feats.device)], crop
 
 
 def _crops_of(scene: PreparedScene, object_id: int, boxes: Sequence[tuple[float, float, float, float]] | None) -> list[int]:

@@ -37,6 +37,11 @@ class EstimatorConfig(BaseModel):
     # Objects solved at once in threads (matching, RANSAC and verification of one object per
     # thread; the RANSAC's CPU ops are single-threaded by design, see ransac_torch).
     solve_threads: int = Field(1, ge=1, le=64)
+    # Detection crops are centred on the median of the box's points, which background and
+    # occluders inside the box pull off the object; training centred them on the object. With
+    # recentre, each crop's pose gives a second crop centred on the posed model, solved again,
+    # and the more confident pose wins (held-out, lmo@8's networks: 0.88 -> 0.90 ADD(S)-0.1d).
+    recentre: bool = False
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
     seed: int = 0

@@ -61,6 +61,8 @@ class PreparedScene:
     depth_mm: (H, W) float32 depth used for refinement and confidence (hole-filled if enabled).
     full_cloud_mm: (P, 3) float32 every depth pixel back-projected, made on first use by ICP.
     has_whole: False when only the crops were prepared (M = 0): every requested object had one.
+    crop_source: (points_mm, colors, pixels) of the full-resolution cloud the crops were cut
+        from, kept when the estimator re-centres crops (`EstimatorConfig.recentre`).
     """
 
     points_mm: np.ndarray
@@ -73,6 +75,7 @@ class PreparedScene:
     crops: list[SceneCrop] = field(default_factory=list)
     full_cloud_mm: np.ndarray | None = None
     has_whole: bool = True
+    crop_source: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def network_points(self) -> int:
