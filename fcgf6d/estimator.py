@@ -162,7 +162,8 @@ class PoseEstimator:
             rows, crop_coords = inside[vox.representative[sel]], vox.coords[sel]
         else:
             rows, crop_coords = inside, coords[inside]
-        return SceneCrop(int(det.object_id), tuple(det.bbox), points_mm[rows], colors[rows], pixels[rows], crop_coords, in_box[rows])
+        return SceneCrop(int(det.object_id), tuple(det.bbox), points_mm[rows], colors[rows], pixels[rows], crop_coords, in_box[rows],
+                         np.asarray(centre, np.float64))
 
     def scene_features(self, scenes: Sequence[PreparedScene]) -> list[SceneFeatures]:
         """ONE network pass for several prepared frames and their detection crops (each a cloud
@@ -372,6 +373,8 @@ class PoseEstimator:
         bounding-box centre, where training centred its crops), or None when there is none."""
         lo, hi = search.obj_points.min(0), search.obj_points.max(0)
         centre = pose.R @ (0.5 * (lo + hi)) + pose.t
+        if crop.centre_mm is not None and np.linalg.norm(centre - crop.centre_mm) < self.cfg.recentre_min_shift * search.entry.diameter_mm:
+            return None  # about the crop already searched
         rng = np.random.default_rng(self.cfg.seed)  # the same crop for the same pose, whatever ran before
         assert scene.crop_source is not None
         new = self._crop(*scene.crop_source, None, Detection(crop.object_id, crop.bbox), rng, centre=centre)

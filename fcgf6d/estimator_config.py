@@ -42,6 +42,9 @@ class EstimatorConfig(BaseModel):
     # recentre, each crop's pose gives a second crop centred on the posed model, solved again,
     # and the more confident pose wins (held-out, lmo@8's networks: 0.88 -> 0.90 ADD(S)-0.1d).
     recentre: bool = False
+    # Skip the second crop when the pose's centre lies within this many diameters of the first
+    # crop's centre (the same crop again, but for the voxel sampling).
+    recentre_min_shift: float = Field(0.0, ge=0)
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
     seed: int = 0

@@ -92,6 +92,7 @@ class SceneCrop:
     points_mm: (C, 3) float32, one point per voxel; colors: (C, 3) float32 in [0, 1];
     pixels: (C, 2) int32 [row, col]; coords: (C, 3) int32 voxel coordinates;
     in_box: (C,) bool, which of them lie inside the detection box (the points matched).
+    centre_mm: (3,) float64, the centre the crop was cut around.
     """
 
     object_id: int
@@ -101,6 +102,7 @@ class SceneCrop:
     pixels: np.ndarray
     coords: np.ndarray
     in_box: np.ndarray
+    centre_mm: np.ndarray | None = None
 
 
 @dataclass

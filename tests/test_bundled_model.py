@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fcgf6d.estimator import Detection, Frame, PoseEstimator
+from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator
 from fcgf6d.metrics import add_or_adds
 from fcgf6d.objects import LMO_NAMES, load_catalogue
 from model_store import ModelStore, default_root
@@ -37,45 +37,71 @@ def test_bundled_store_verifies_and_is_small() -> None:
     assert manifest["confidence"]["calibration"]["samples"] > 0
 
 
-def test_bundled_model_finds_poses_on_fresh_renders(bundle) -> None:
-    """Production finds most poses on fresh renders, and its full-resolution crops do better than
-    crops of the frame's sample (what lmo@1-4 served) on the same frames and boxes."""
-    import dataclasses
-
+@pytest.fixture(scope="module")
+def fresh_frames() -> list:
+    """8 frames rendered with a seed no split uses (640x480, all 8 LM-O objects)."""
     from training.synth.config import SynthConfig
     from training.synth.writer import render_scene
 
     catalogue = load_catalogue(LMO_MODELS, names=LMO_NAMES)
+    return [render_scene(catalogue, SynthConfig(frames_per_scene=1), FRESH_SEED, scene_id, nthreads=1)[0] for scene_id in range(8)]
+
+
+def _solve_instances(bundle, estimator: PoseEstimator, frame, pad: float = 0.0) -> list[tuple[bool, float | None]]:
+    """(ADD(S) < 0.1 d, confidence; None without a pose) for each instance (visib >= 0.5) of `frame`, each solved in
+    its own box: the ground-truth visible box, widened by `pad` x its size on every side."""
+    instances = [i for i in frame.instances if i.visib_fract >= 0.5]
+    height, width = frame.depth_mm.shape
+    detections = []
+    for inst in instances:
+        x, y, w, h = gt_box(np.asarray(inst.mask_visib))
+        x0, y0 = max(0.0, x - pad * w), max(0.0, y - pad * h)
+        detections.append(Detection(inst.obj_id, (x0, y0, min(width, x + w + pad * w) - x0, min(height, y + h + pad * h) - y0)))
+    scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections)
+    feats = estimator.scene_features([scene])[0]
+    results = []
+    for inst, det in zip(instances, detections):
+        poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=[det])
+        if not poses:
+            results.append((False, None))
+            continue
+        entry = bundle.objects[inst.obj_id]
+        err = add_or_adds(entry.points_mm.numpy().astype(np.float64), np.asarray(inst.R_m2c), np.asarray(inst.t_m2c),
+                          poses[0].R, poses[0].t, entry.symmetric)
+        results.append((bool(err < 0.1 * entry.diameter_mm), poses[0].confidence))
+    return results
+
+
+def test_recentred_crops_recover_objects_a_wide_box_pulls_the_crop_off(bundle, fresh_frames) -> None:
+    """Production re-centres each detection crop on its first pose (`recentre`). Boxes widened by
+    30 % per side hold more background, which pulls the box median, and so the crop, off the
+    object; the second crop, centred on the posed model as in training, finds more of them."""
+    assert PoseEstimator(bundle).cfg.recentre
+    plain = PoseEstimator(bundle, EstimatorConfig(recentre=False))
+    rates = {
+        name: float(np.mean([ok for frame in fresh_frames for ok, _ in _solve_instances(bundle, est, frame, pad=0.3)]))
+        for name, est in (("recentre", PoseEstimator(bundle)), ("plain", plain))
+    }
+    # Measured 28 vs 26 of the 31 instances with lmo@8's networks.
+    assert rates["recentre"] > rates["plain"], rates
+
+
+def test_bundled_model_finds_poses_on_fresh_renders(bundle, fresh_frames) -> None:
+    """Production finds most poses on fresh renders, and its full-resolution crops do better than
+    crops of the frame's sample (what lmo@1-4 served) on the same frames and boxes."""
+    import dataclasses
+
     sampled_bundle = dataclasses.replace(bundle, preprocess=bundle.preprocess.model_copy(update={"crop_resolution": "sampled"}))
     estimators = {"full": PoseEstimator(bundle), "sampled": PoseEstimator(sampled_bundle)}
-    successes: dict[str, list[bool]] = {"full": [], "sampled": []}
-    confidences = []
-    for scene_id in range(8):
-        (frame,) = render_scene(catalogue, SynthConfig(frames_per_scene=1), FRESH_SEED, scene_id, nthreads=1)
-        instances = [i for i in frame.instances if i.visib_fract >= 0.5]
-        detections = [Detection(i.obj_id, gt_box(np.asarray(i.mask_visib))) for i in instances]
-        for mode, estimator in estimators.items():
-            scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections)
-            feats = estimator.scene_features([scene])[0]
-            for inst, det in zip(instances, detections):
-                poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=[det])
-                entry = bundle.objects[inst.obj_id]
-                if not poses:
-                    successes[mode].append(False)
-                    continue
-                err = add_or_adds(entry.points_mm.numpy().astype(np.float64), np.asarray(inst.R_m2c),
-                                  np.asarray(inst.t_m2c), poses[0].R, poses[0].t, entry.symmetric)
-                successes[mode].append(err < 0.1 * entry.diameter_mm)
-                if mode == "full":
-                    confidences.append((poses[0].confidence, err < 0.1 * entry.diameter_mm))
-    rate = {mode: float(np.mean(s)) for mode, s in successes.items()}
+    results = {mode: [r for frame in fresh_frames for r in _solve_instances(bundle, est, frame)] for mode, est in estimators.items()}
+    rate = {mode: float(np.mean([ok for ok, _ in found])) for mode, found in results.items()}
     # Measured 0.94 (full) and 0.68 (sampled) on these 31 instances with lmo@8, 0.84 and 0.71 with
     # lmo@7, 0.90 and 0.65 with lmo@6 (10,000 RANSAC hypotheses), 0.81 and 0.61 with lmo@5;
     # random features give ~0.
-    assert len(successes["full"]) >= 25 and rate["full"] >= MIN_SUCCESS, rate
+    assert len(results["full"]) >= 25 and rate["full"] >= MIN_SUCCESS, rate
     assert rate["full"] > rate["sampled"], rate
-    good = [c for c, ok in confidences if ok]
-    bad = [c for c, ok in confidences if not ok]
+    good = [c for ok, c in results["full"] if ok]
+    bad = [c for ok, c in results["full"] if not ok and c is not None]
     if good and bad:
         assert np.mean(good) > np.mean(bad), "the confidence ranks correct poses above wrong ones"
 
