@@ -58,7 +58,8 @@ def evaluate_fpfh(bundle, split: str, prior: str, max_frames: int | None, min_vi
             start = time.perf_counter()
             R, t, fitness = fpfh_pose(entry.points_mm.cpu().numpy(), points, bundle.preprocess.voxel_mm)
             ms = (time.perf_counter() - start) * 1e3
-            records.append(score_instance(sample.scene_id, sample.im_id, inst, entry, R, t, fitness, float("nan"), ms))
+            records.append(score_instance(sample.scene_id, sample.im_id, inst, entry, R, t, fitness, float("nan"), ms,
+                                          unseen_share=float("nan")))  # FPFH's matches are not scored
     return summarise(bundle, records)
 
 

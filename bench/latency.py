@@ -1,4 +1,4 @@
-"""Benchmark: per-stage latency of one estimate (decode, preprocess, network, registration, total).
+"""Benchmark: per-stage latency of one estimate (decode, preprocess, network, registration, recentre, total).
 
 In-process, with the service's own decoding and the real estimator, on rendered frames; for 1,
 4 and 8 objects asked for, at 20,000 and 50,000 scene points (the checkpoint's `scene_points`
@@ -41,7 +41,7 @@ from service.imaging import decode_depth, decode_rgb  # noqa: E402
 from service.loader import load_model  # noqa: E402
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models"
-STAGES = ("decode", "preprocess", "network", "registration", "total")
+STAGES = ("decode", "preprocess", "network", "registration", "recentre", "total")
 
 
 RenderedFrame = tuple[bytes, bytes, np.ndarray, list[Detection]]
@@ -106,7 +106,10 @@ def time_once(
     end = time.perf_counter()
     return {
         "decode": (decoded - start) * 1e3, "preprocess": (prepared - decoded) * 1e3, "network": (networked - prepared) * 1e3,
-        "registration": timings.get("registration", (end - networked) * 1e3), "total": (end - start) * 1e3,
+        "registration": timings.get("registration", (end - networked) * 1e3),
+        # Cutting the second, re-centred crop of each detection and its network pass, when the model
+        # recentres (its search is in registration).
+        "recentre": timings.get("recentre", 0.0), "total": (end - start) * 1e3,
         "scene_points": float(scene.network_points),
     }
 

@@ -330,12 +330,13 @@ class PoseEstimator:
                 accepted.append(posed)
                 active[scene_idx[_points_near(region_mm[scene_idx], posed, removal_mm)]] = False
             if self.cfg.recentre and crop is not None and scene.crop_source is not None and len(results) > first_here:
-                start = time.perf_counter()
+                start, searched = time.perf_counter(), timings["registration"] + timings["refine"]
                 better = self._recentred(scene, crop, results[first_here], search)
                 if better is not None and better.confidence > results[first_here].confidence:
                     results[first_here] = better
                     accepted[first_here] = obj_points @ better.R.T + better.t
-                timings["recentre"] += (time.perf_counter() - start) * 1e3
+                # The second crop's cut and network pass; its search counts where the first one's does.
+                timings["recentre"] += (time.perf_counter() - start) * 1e3 - (timings["registration"] + timings["refine"] - searched)
         return results
 
     def _search(

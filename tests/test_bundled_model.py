@@ -44,7 +44,8 @@ def fresh_frames() -> list:
     from training.synth.writer import render_scene
 
     catalogue = load_catalogue(LMO_MODELS, names=LMO_NAMES)
-    return [render_scene(catalogue, SynthConfig(frames_per_scene=1), FRESH_SEED, scene_id, nthreads=1)[0] for scene_id in range(8)]
+    cfg = SynthConfig(frames_per_scene=1)
+    return [frame for scene_id in range(8) for frame in render_scene(catalogue, cfg, FRESH_SEED, scene_id, nthreads=1)]
 
 
 def _solve_instances(bundle, estimator: PoseEstimator, frame, pad: float = 0.0) -> list[tuple[bool, float | None]]:
