@@ -176,34 +176,18 @@ def infonce_loss(pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Ge
         i, j = pair.positives[:, 0], pair.positives[:, 1]
         a, b = fo[i], fs[j]
         d_pos.append(_distance(a, b).detach())
-        eye = torch.eye(n_pos, dtype=torch.bool, device=a.device)
         # Object -> scene: matched scene voxels, then extra random scene voxels.
-        cols = j
-        if cfg.infonce_scene_negatives > 0:
-            extra = _scene_candidates(fs.shape[0], cfg.infonce_scene_negatives, generator, fs.device)
-            cols = torch.cat([j, extra])
-        logits = -squared_distances(a, fs[cols]) / (2.0 * cfg.temperature)
-        near = squared_distances(pair.scene_points_mm[j].double(), pair.scene_points_mm[cols].double())
-        near = (near <= pair.radius_scene_mm**2 + 1e-6) | (j[:, None] == cols[None, :])
-        near[:, :n_pos] &= ~eye
-        logits = logits.masked_fill(near, float("-inf"))
-        target = torch.arange(n_pos, device=a.device)
-        losses_o2s.append(F.cross_entropy(logits, target, reduction="none"))
-        accuracy.append((logits.argmax(1) == target).float())
+        loss, correct = _infonce_rows(a, fs, j, cfg.infonce_scene_negatives, pair.scene_points_mm, pair.radius_scene_mm,
+                                      cfg.temperature, generator)
+        losses_o2s.append(loss)
+        accuracy.append(correct.float())
         # Scene -> object: matched object voxels, then extra random object voxels. Only the extra
         # ones reach the side the camera does not see: without them nothing keeps a scene voxel
         # away from the hidden side's features, and mutual matching over the whole object model
         # then pairs it with a point there (the flipped poses of near-symmetric objects).
-        rows = i
-        if cfg.infonce_object_negatives > 0:
-            extra = _scene_candidates(fo.shape[0], cfg.infonce_object_negatives, generator, fo.device)
-            rows = torch.cat([i, extra])
-        logits = -squared_distances(b, fo[rows]) / (2.0 * cfg.temperature)
-        near = squared_distances(pair.obj_points_mm[i].double(), pair.obj_points_mm[rows].double())
-        near = (near <= pair.radius_obj_mm**2 + 1e-6) | (i[:, None] == rows[None, :])
-        near[:, :n_pos] &= ~eye
-        logits = logits.masked_fill(near, float("-inf"))
-        losses_s2o.append(F.cross_entropy(logits, target, reduction="none"))
+        loss, _ = _infonce_rows(b, fo, i, cfg.infonce_object_negatives, pair.obj_points_mm, pair.radius_obj_mm,
+                                cfg.temperature, generator)
+        losses_s2o.append(loss)
     like = pairs[0].obj_feats
     o2s = _mean_or_zero(losses_o2s, like)
     s2o = _mean_or_zero(losses_s2o, like)
@@ -221,6 +205,27 @@ def infonce_loss(pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Ge
         "positives": float(all_pos.numel()),
     }
     return LossTerms(total=total, parts=parts)
+
+
+def _infonce_rows(
+    anchors: torch.Tensor, feats: torch.Tensor, matched: torch.Tensor, extra: int, points_mm: torch.Tensor,
+    radius_mm: float, temperature: float, generator: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One InfoNCE direction. Anchor k (anchors: (P, F)) competes for its positive feats[matched[k]]
+    against the other matched rows of `feats` (N, F) plus `extra` random ones; candidates within
+    `radius_mm` of the true match (points_mm: (N, 3)) are masked. Returns the (P,) cross-entropy
+    and whether each anchor's best candidate is its positive."""
+    n_pos = matched.shape[0]
+    cols = matched
+    if extra > 0:
+        cols = torch.cat([matched, _scene_candidates(feats.shape[0], extra, generator, feats.device)])
+    logits = -squared_distances(anchors, feats[cols]) / (2.0 * temperature)
+    near = squared_distances(points_mm[matched].double(), points_mm[cols].double())
+    near = (near <= radius_mm**2 + 1e-6) | (matched[:, None] == cols[None, :])
+    near[:, :n_pos] &= ~torch.eye(n_pos, dtype=torch.bool, device=anchors.device)
+    logits = logits.masked_fill(near, float("-inf"))
+    target = torch.arange(n_pos, device=anchors.device)
+    return F.cross_entropy(logits, target, reduction="none"), logits.argmax(1) == target
 
 
 def compute_loss(pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Generator) -> LossTerms:
