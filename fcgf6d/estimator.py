@@ -151,8 +151,9 @@ class PoseEstimator:
         in_box = points_in_boxes(pixels, [det.bbox])
         if entry is None or in_box.sum() < 3:
             return None
-        # The median of the box's points lands on the object when it fills most of its box,
-        # which a detector's box does; training centred its crops on the true centre.
+        # The median of the box's points lands near the object when it fills most of its box;
+        # background and occluders pull it off (training centred its crops on the true centre),
+        # which is what `recentre` mends once a pose is known (docs/registration.md).
         centre = np.median(points_mm[in_box], axis=0) if centre is None else centre
         radius = float(pre.crop_factor) * entry.diameter_mm
         inside = np.flatnonzero(((points_mm - centre) ** 2).sum(1) <= radius**2)
