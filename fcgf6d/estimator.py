@@ -17,6 +17,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry
+from fcgf6d.crops import crops_of, cut_crop, in_box_region
 from fcgf6d.estimator_config import EstimatorConfig
 from fcgf6d.features import compute_features
 from fcgf6d.frames import (
@@ -110,7 +111,7 @@ class PoseEstimator:
         if pre.crop_factor is not None and pre.crop_resolution == "full":
             # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
             # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
-            crops = [c for det in detections if (c := self._crop(points, colors, pixels, None, det, crop_rng)) is not None]
+            crops = [c for det in detections if (c := cut_crop(points, colors, pixels, None, det, self.bundle, crop_rng)) is not None]
         crop_source = (points, colors, pixels) if crops and self.cfg.recentre else None
         wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
         has_whole = not (wanted is not None and crops and wanted <= {c.object_id for c in crops})
@@ -134,37 +135,9 @@ class PoseEstimator:
         )
         if pre.crop_factor is not None and pre.crop_resolution == "sampled":
             source = (prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)
-            prepared.crops = [c for det in detections if (c := self._crop(*source, det, crop_rng)) is not None]
+            prepared.crops = [c for det in detections if (c := cut_crop(*source, det, self.bundle, crop_rng)) is not None]
         prepared.timings_ms["preprocess"] = (time.perf_counter() - start) * 1e3
         return prepared
-
-    def _crop(
-        self, points_mm: np.ndarray, colors: np.ndarray, pixels: np.ndarray, coords: np.ndarray | None,
-        det: Detection, rng: np.random.Generator, centre: np.ndarray | None = None,
-    ) -> SceneCrop | None:
-        """The points of (points_mm, colors, pixels) within crop_factor x diameter of `centre`
-        (default: the median of those inside the detection box). coords None: voxelise them at Q
-        (at most V_S voxels), as training did; else they are voxels already, with these
-        coordinates."""
-        pre = self.bundle.preprocess
-        entry = self.bundle.objects.get(int(det.object_id))
-        in_box = points_in_boxes(pixels, [det.bbox])
-        if entry is None or in_box.sum() < 3:
-            return None
-        # The median of the box's points lands near the object when it fills most of its box;
-        # background and occluders pull it off (training centred its crops on the true centre),
-        # which is what `recentre` mends once a pose is known (docs/registration.md).
-        centre = np.median(points_mm[in_box], axis=0) if centre is None else centre
-        radius = float(pre.crop_factor) * entry.diameter_mm
-        inside = np.flatnonzero(((points_mm - centre) ** 2).sum(1) <= radius**2)
-        if coords is None:
-            vox = voxelize(points_mm[inside], pre.voxel_mm, mode="random", rng=rng)
-            sel = sample_indices(len(vox.representative), pre.scene_points, rng)
-            rows, crop_coords = inside[vox.representative[sel]], vox.coords[sel]
-        else:
-            rows, crop_coords = inside, coords[inside]
-        return SceneCrop(int(det.object_id), tuple(det.bbox), points_mm[rows], colors[rows], pixels[rows], crop_coords, in_box[rows],
-                         np.asarray(centre, np.float64))
 
     def scene_features(self, scenes: Sequence[PreparedScene]) -> list[SceneFeatures]:
         """ONE network pass for several prepared frames and their detection crops (each a cloud
@@ -235,7 +208,7 @@ class PoseEstimator:
         for det in detections:
             boxes.setdefault(int(det.object_id), []).append(det.bbox)
         if not scene.has_whole:
-            uncropped = [e.id for e in entries if not _crops_of(scene, e.id, boxes.get(e.id))]
+            uncropped = [e.id for e in entries if not crops_of(scene, e.id, boxes.get(e.id))]
             if uncropped:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
 
@@ -270,9 +243,9 @@ class PoseEstimator:
         """(scene points (C, 3) mm, their features (C, F), the crop or None) to match the object
         against: the in-box points of its detection crops when the checkpoint uses crops, else the
         whole scene's points inside its boxes (or all of them)."""
-        crops = [(scene.crops[i], scene_feats.crops[i]) for i in _crops_of(scene, entry.id, boxes)]
+        crops = [(scene.crops[i], scene_feats.crops[i]) for i in crops_of(scene, entry.id, boxes)]
         if crops:
-            return [_in_box(c, f) for c, f in crops]
+            return [in_box_region(c, f) for c, f in crops]
         rows = np.arange(len(scene.points_mm)) if not boxes else np.flatnonzero(points_in_boxes(scene.pixels, boxes))
         whole = scene_feats.whole
         return [(scene.points_mm[rows], whole[torch.as_tensor(rows, device=whole.device)], None)]
@@ -379,10 +352,10 @@ class PoseEstimator:
             return None  # about the crop already searched
         rng = np.random.default_rng(self.cfg.seed)  # the same crop for the same pose, whatever ran before
         assert scene.crop_source is not None
-        new = self._crop(*scene.crop_source, None, Detection(crop.object_id, crop.bbox), rng, centre=centre)
+        new = cut_crop(*scene.crop_source, None, Detection(crop.object_id, crop.bbox), self.bundle, rng, centre=centre)
         if new is None or not new.in_box.any():
             return None
-        region_mm, feats, _ = _in_box(new, self._cloud_features([new])[0])
+        region_mm, feats, _ = in_box_region(new, self._cloud_features([new])[0])
         best = self._search(scene, region_mm, feats, np.arange(len(region_mm)), search)
         if best is None:
             return None
@@ -445,17 +418,6 @@ class _Search:
     reg_cfg: RegistrationConfig
     refine: bool
     timings: dict[str, float]
-
-
-def _in_box(crop: SceneCrop, feats: torch.Tensor) -> tuple[np.ndarray, torch.Tensor, SceneCrop]:
-    """The crop's in-box points (C', 3) mm and their features (C', F): the points matched."""
-    return crop.points_mm[crop.in_box], feats[torch.as_tensor(np.flatnonzero(crop.in_box), device=feats.device)], crop
-
-
-def _crops_of(scene: PreparedScene, object_id: int, boxes: Sequence[tuple[float, float, float, float]] | None) -> list[int]:
-    """Indices into `scene.crops` of the crops made for `object_id` from one of `boxes`."""
-    wanted = {tuple(b) for b in boxes or ()}
-    return [i for i, c in enumerate(scene.crops) if c.object_id == object_id and c.bbox in wanted]
 
 
 def _points_near(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:

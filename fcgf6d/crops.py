@@ -1,0 +1,61 @@
+"""Detection crops: the scene around one detection, cut as training cut its crops.
+
+Training voxelises the points within `preprocess.crop_factor` x the object's diameter of the
+object's true centre. At run time the centre is the median of the detection box's points, or a
+given one (`EstimatorConfig.recentre` passes the centre of a found pose).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from fcgf6d.bundle import ModelBundle
+from fcgf6d.frames import Detection, PreparedScene, SceneCrop, points_in_boxes
+from fcgf6d.geometry import sample_indices, voxelize
+
+__all__ = ["crops_of", "cut_crop", "in_box_region"]
+
+
+def cut_crop(
+    points_mm: np.ndarray, colors: np.ndarray, pixels: np.ndarray, coords: np.ndarray | None,
+    det: Detection, bundle: ModelBundle, rng: np.random.Generator, centre: np.ndarray | None = None,
+) -> SceneCrop | None:
+    """The points of (points_mm (N, 3) mm, colors (N, 3), pixels (N, 2)) within crop_factor x
+    diameter of `centre` (3,) mm (default: the median of those inside the detection box).
+    coords None: voxelise them at Q (at most V_S voxels), as training did; else they are voxels
+    already, with these (N, 3) coordinates. None for an unknown object or fewer than 3 points in
+    the box."""
+    pre = bundle.preprocess
+    entry = bundle.objects.get(int(det.object_id))
+    in_box = points_in_boxes(pixels, [det.bbox])
+    if entry is None or in_box.sum() < 3:
+        return None
+    # The median of the box's points lands near the object when it fills most of its box;
+    # background and occluders pull it off (training centred its crops on the true centre),
+    # which is what `recentre` mends once a pose is known (docs/registration.md).
+    centre = np.median(points_mm[in_box], axis=0) if centre is None else centre
+    radius = float(pre.crop_factor) * entry.diameter_mm
+    inside = np.flatnonzero(((points_mm - centre) ** 2).sum(1) <= radius**2)
+    if coords is None:
+        vox = voxelize(points_mm[inside], pre.voxel_mm, mode="random", rng=rng)
+        sel = sample_indices(len(vox.representative), pre.scene_points, rng)
+        rows, crop_coords = inside[vox.representative[sel]], vox.coords[sel]
+    else:
+        rows, crop_coords = inside, coords[inside]
+    return SceneCrop(int(det.object_id), tuple(det.bbox), points_mm[rows], colors[rows], pixels[rows], crop_coords, in_box[rows],
+                     np.asarray(centre, np.float64))
+
+
+def in_box_region(crop: SceneCrop, feats: torch.Tensor) -> tuple[np.ndarray, torch.Tensor, SceneCrop]:
+    """The crop's in-box points (C', 3) mm and their features (C', F) of `feats` (C, F): the
+    points an object is matched against; and the crop."""
+    return crop.points_mm[crop.in_box], feats[torch.as_tensor(np.flatnonzero(crop.in_box), device=feats.device)], crop
+
+
+def crops_of(scene: PreparedScene, object_id: int, boxes: Sequence[tuple[float, float, float, float]] | None) -> list[int]:
+    """Indices into `scene.crops` of the crops made for `object_id` from one of `boxes`."""
+    wanted = {tuple(b) for b in boxes or ()}
+    return [i for i, c in enumerate(scene.crops) if c.object_id == object_id and c.bbox in wanted]
