@@ -87,6 +87,22 @@ def test_recentred_crops_recover_objects_a_wide_box_pulls_the_crop_off(bundle, f
     assert rates["recentre"] > rates["plain"], rates
 
 
+def test_recentre_keeps_the_full_cloud_and_reports_its_stage_only_when_on(bundle, fresh_frames) -> None:
+    """With recentre the prepared scene keeps the full-resolution cloud for the second crops and
+    the timings gain a `recentre` stage; without it neither (the memory and the key stay out)."""
+    frame = fresh_frames[0]
+    inst = next(i for i in frame.instances if i.visib_fract >= 0.5)
+    detections = [Detection(inst.obj_id, gt_box(np.asarray(inst.mask_visib)))]
+    for on in (True, False):
+        estimator = PoseEstimator(bundle, EstimatorConfig(recentre=on))
+        scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections, objects=[inst.obj_id])
+        assert (scene.crop_source is not None) == on
+        _, _, timings = estimator.solve(scene, estimator.scene_features([scene])[0], objects=[inst.obj_id], detections=detections)
+        assert ("recentre" in timings) == on, timings
+        if on:
+            assert timings["recentre"] > 0.0
+
+
 def test_bundled_model_finds_poses_on_fresh_renders(bundle, fresh_frames) -> None:
     """Production finds most poses on fresh renders, and its full-resolution crops do better than
     crops of the frame's sample (what lmo@1-4 served) on the same frames and boxes."""
