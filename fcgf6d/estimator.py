@@ -290,27 +290,19 @@ class PoseEstimator:
                 best = self._search(scene, region_mm, feats, scene_idx, search)
                 if best is None:
                     break
-                confidence, R, t, features, inlier_count = best
-                if confidence < min_confidence or (results and confidence < self.instance_threshold):
+                pose = _pose_result(entry, len(results), best)
+                if pose.confidence < min_confidence or (results and pose.confidence < self.instance_threshold):
                     break
-                results.append(
-                    PoseResult(
-                        entry.id, entry.name, len(results), np.asarray(R, np.float64), np.asarray(t, np.float64),
-                        confidence, int(inlier_count), tuple(float(v) for v in features),
-                    )
-                )
+                results.append(pose)
                 # Remove the scene points the accepted pose explains, then look for another instance.
-                posed = obj_points @ np.asarray(R).T + np.asarray(t)
+                posed = obj_points @ pose.R.T + pose.t
                 accepted.append(posed)
                 active[scene_idx[_points_near(region_mm[scene_idx], posed, removal_mm)]] = False
             if self.cfg.recentre and crop is not None and scene.crop_source is not None and len(results) > first_here:
-                start, searched = time.perf_counter(), timings["registration"] + timings["refine"]
                 better = self._recentred(scene, crop, results[first_here], search)
                 if better is not None and better.confidence > results[first_here].confidence:
                     results[first_here] = better
                     accepted[first_here] = obj_points @ better.R.T + better.t
-                # The second crop's cut and network pass; its search counts where the first one's does.
-                timings["recentre"] += (time.perf_counter() - start) * 1e3 - (timings["registration"] + timings["refine"] - searched)
         return results
 
     def _search(
@@ -352,18 +344,16 @@ class PoseEstimator:
             return None  # about the crop already searched
         rng = np.random.default_rng(self.cfg.seed)  # the same crop for the same pose, whatever ran before
         assert scene.crop_source is not None
+        # Timed: the cut and the network pass; the search counts in registration, as the first one's.
+        start = time.perf_counter()
         new = cut_crop(*scene.crop_source, None, Detection(crop.object_id, crop.bbox), self.bundle, rng, centre=centre)
-        if new is None or not new.in_box.any():
+        region = in_box_region(new, self._cloud_features([new])[0]) if new is not None and new.in_box.any() else None
+        search.timings["recentre"] += (time.perf_counter() - start) * 1e3
+        if region is None:
             return None
-        region_mm, feats, _ = in_box_region(new, self._cloud_features([new])[0])
+        region_mm, feats, _ = region
         best = self._search(scene, region_mm, feats, np.arange(len(region_mm)), search)
-        if best is None:
-            return None
-        confidence, R, t, features, inlier_count = best
-        return PoseResult(
-            pose.object_id, pose.object_name, pose.instance, np.asarray(R, np.float64), np.asarray(t, np.float64),
-            confidence, int(inlier_count), tuple(float(v) for v in features),
-        )
+        return None if best is None else _pose_result(search.entry, pose.instance, best)
 
     def _score(
         self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray,
@@ -418,6 +408,15 @@ class _Search:
     reg_cfg: RegistrationConfig
     refine: bool
     timings: dict[str, float]
+
+
+def _pose_result(entry: ObjectEntry, instance: int, best: tuple[float, np.ndarray, np.ndarray, np.ndarray, int]) -> PoseResult:
+    """The PoseResult of a search's best (confidence, R, t, evidence, inliers)."""
+    confidence, R, t, features, inlier_count = best
+    return PoseResult(
+        entry.id, entry.name, instance, np.asarray(R, np.float64), np.asarray(t, np.float64),
+        confidence, int(inlier_count), tuple(float(v) for v in features),
+    )
 
 
 def _points_near(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:
