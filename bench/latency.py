@@ -1,4 +1,4 @@
-"""Benchmark: per-stage latency of one estimate (decode, preprocess, network, registration, recentre, total).
+"""Benchmark: per-stage latency of one estimate (decode, preprocess, network, registration, recentre, fallback, total).
 
 In-process, with the service's own decoding and the real estimator, on rendered frames; for 1,
 4 and 8 objects asked for, at 20,000 and 50,000 scene points (the checkpoint's `scene_points`
@@ -41,7 +41,7 @@ from service.imaging import decode_depth, decode_rgb  # noqa: E402
 from service.loader import load_model  # noqa: E402
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models"
-STAGES = ("decode", "preprocess", "network", "registration", "recentre", "total")
+STAGES = ("decode", "preprocess", "network", "registration", "recentre", "fallback", "total")
 
 
 RenderedFrame = tuple[bytes, bytes, np.ndarray, list[Detection]]
@@ -109,7 +109,9 @@ def time_once(
         "registration": timings.get("registration", (end - networked) * 1e3),
         # Cutting the second, re-centred crop of each detection and its network pass, when the model
         # recentres (its search is in registration).
-        "recentre": timings.get("recentre", 0.0), "total": (end - start) * 1e3,
+        "recentre": timings.get("recentre", 0.0),
+        # The same for the fallback crops of doubtful poses, when the model falls back.
+        "fallback": timings.get("fallback", 0.0), "total": (end - start) * 1e3,
         "scene_points": float(scene.network_points),
     }
 

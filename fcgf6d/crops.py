@@ -2,7 +2,8 @@
 
 Training voxelises the points within `preprocess.crop_factor` x the object's diameter of the
 object's true centre. At run time the centre is the median of the detection box's points, or a
-given one (`EstimatorConfig.recentre` passes the centre of a found pose).
+given one: `EstimatorConfig.recentre` passes the centre of a found pose, and
+`EstimatorConfig.fallback` the alternatives of `fallback_centres`.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from fcgf6d.bundle import ModelBundle
 from fcgf6d.frames import Detection, PreparedScene, SceneCrop, points_in_boxes
 from fcgf6d.geometry import sample_indices, voxelize
 
-__all__ = ["crops_of", "cut_crop", "in_box_region"]
+__all__ = ["crops_of", "cut_crop", "fallback_centres", "in_box_region"]
 
 
 def cut_crop(
@@ -47,6 +48,42 @@ def cut_crop(
         rows, crop_coords = inside, coords[inside]
     return SceneCrop(int(det.object_id), tuple(det.bbox), points_mm[rows], colors[rows], pixels[rows], crop_coords, in_box[rows],
                      np.asarray(centre, np.float64))
+
+
+def fallback_centres(
+    points_mm: np.ndarray, pixels: np.ndarray, bbox: tuple[float, float, float, float], K: np.ndarray, diameter_mm: float,
+    ray_quantiles: Sequence[float], depth_bands: Sequence[tuple[float, float]],
+) -> list[np.ndarray]:
+    """Alternative crop centres (3,) mm for a detection whose first crop gave a doubtful pose.
+
+    An occluder in front of the object or background behind it pulls the median of the box's
+    points off the object; these guesses weigh the box's depths differently:
+    - per q in ray_quantiles: on the ray through the box's centre pixel, at the q-quantile of the
+      box's depths plus a quarter diameter (the object's centre lies behind its visible surface);
+    - per (lo, hi) in depth_bands: the median of the box's points whose depth lies between the
+      lo- and hi-quantiles of the box's depths.
+
+    Args:
+        points_mm: (N, 3) the full-resolution cloud, mm; pixels: (N, 2) int [row, col].
+        bbox: (x, y, w, h) pixels; K: (3, 3) intrinsics; diameter_mm: the object's diameter.
+    Returns:
+        The centres, rays first, in the order given; none when the box holds fewer than 3 points.
+    """
+    if points_mm.ndim != 2 or points_mm.shape[1] != 3 or pixels.shape != (len(points_mm), 2):
+        raise ValueError(f"points_mm must be (N, 3) and pixels (N, 2), got {points_mm.shape} and {pixels.shape}")
+    box_points = points_mm[points_in_boxes(pixels, [bbox])].astype(np.float64)
+    if len(box_points) < 3:
+        return []
+    depths = box_points[:, 2]
+    x, y, w, h = bbox
+    ray = np.array([(x + w / 2 - K[0, 2]) / K[0, 0], (y + h / 2 - K[1, 2]) / K[1, 1], 1.0])
+    centres = [ray * (float(np.quantile(depths, q)) + 0.25 * diameter_mm) for q in ray_quantiles]
+    by_depth = box_points[np.argsort(depths, kind="stable")]
+    n = len(by_depth)
+    for lo, hi in depth_bands:
+        first = min(int(lo * n), n - 1)
+        centres.append(np.median(by_depth[first:max(int(hi * n), first + 1)], axis=0))
+    return centres
 
 
 def in_box_region(crop: SceneCrop, feats: torch.Tensor) -> tuple[np.ndarray, torch.Tensor, SceneCrop]:

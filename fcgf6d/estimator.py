@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -31,16 +30,8 @@ from fcgf6d.frames import (
     points_in_boxes,
 )
 from fcgf6d.geometry import backproject, fill_depth_holes, sample_indices, voxelize
-from fcgf6d.matching import mutual_nearest
-from fcgf6d.registration import (
-    ConfidenceModel,
-    Registration,
-    RegistrationConfig,
-    confidence_features,
-    point_spacing_mm,
-    refine_icp,
-    register_hypotheses,
-)
+from fcgf6d.registration import ConfidenceModel
+from fcgf6d.search import ObjectSearch, pose_result
 
 __all__ = [
     "Detection",
@@ -54,6 +45,10 @@ __all__ = [
     "points_in_boxes",
     "SceneFeatures",
 ]
+
+
+# The stages `solve` times (ms); refine, recentre and fallback only when they run.
+_SOLVE_STAGES = ("registration", "refine", "recentre", "fallback")
 
 
 class PoseEstimator:
@@ -112,7 +107,7 @@ class PoseEstimator:
             # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
             # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
             crops = [c for det in detections if (c := cut_crop(points, colors, pixels, None, det, self.bundle, crop_rng)) is not None]
-        crop_source = (points, colors, pixels) if crops and self.cfg.recentre else None
+        crop_source = (points, colors, pixels) if crops and (self.cfg.recentre or self.cfg.fallback) else None
         wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
         has_whole = not (wanted is not None and crops and wanted <= {c.object_id for c in crops})
         if has_whole:
@@ -213,7 +208,7 @@ class PoseEstimator:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
 
         def solve_one(entry: ObjectEntry) -> tuple[list[PoseResult], dict[str, float]]:
-            own = {"registration": 0.0, "refine": 0.0, "recentre": 0.0}
+            own = dict.fromkeys(_SOLVE_STAGES, 0.0)
             return self._solve_object(scene, scene_feats, entry, boxes.get(entry.id), max_instances, min_confidence, refine, own), own
 
         workers = min(self.cfg.solve_threads, len(entries))
@@ -222,7 +217,7 @@ class PoseEstimator:
                 outcomes = list(pool.map(solve_one, entries))
         else:
             outcomes = [solve_one(entry) for entry in entries]
-        timings = {"registration": 0.0, "refine": 0.0, "recentre": 0.0}  # summed over objects (threads overlap)
+        timings = dict.fromkeys(_SOLVE_STAGES, 0.0)  # summed over objects (threads overlap)
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry, (found, own) in zip(entries, outcomes):
@@ -235,6 +230,8 @@ class PoseEstimator:
             timings.pop("refine")
         if not self.cfg.recentre:
             timings.pop("recentre")
+        if not self.cfg.fallback:
+            timings.pop("fallback")
         return poses, not_found, timings
 
     def _search_regions(
@@ -261,23 +258,10 @@ class PoseEstimator:
         refine: bool,
         timings: dict[str, float],
     ) -> list[PoseResult]:
-        voxel = self.bundle.preprocess.voxel_mm
-        removal_mm = max(2.0 * voxel, 0.05 * entry.diameter_mm)
+        removal_mm = max(2.0 * self.bundle.preprocess.voxel_mm, 0.05 * entry.diameter_mm)
         accepted: list[np.ndarray] = []  # posed model points of the accepted instances
-        obj_points = entry.points_mm.cpu().numpy().astype(np.float64)
-        obj_normals = entry.normals.cpu().numpy().astype(np.float64)
-        spacing = point_spacing_mm(obj_points)  # once per object, not once per scored pose
-        reg_cfg = RegistrationConfig(
-            backend=self.cfg.registration_backend,
-            inlier_distance_mm=self.cfg.inlier_voxels * voxel,
-            max_iterations=self.cfg.ransac_iterations,
-            seed=self.cfg.seed,
-            hypotheses=self.cfg.hypotheses,
-            sampling=self.cfg.sampling,
-            # The batched torch RANSAC runs where the network runs (the GPU when there is one).
-            device=self.bundle.device.type if self.cfg.registration_backend == "torch" else None,
-        )
-        search = _Search(entry, obj_points, obj_normals, spacing, reg_cfg, refine, timings)
+        search = ObjectSearch(self.bundle, self.cfg, self.confidence_model, entry, self._cloud_features, refine, timings)
+        obj_points = search.obj_points
         results: list[PoseResult] = []
         for region_mm, feats, crop in self._search_regions(scene, scene_feats, entry, boxes):
             # Region points no accepted pose explains yet (regions of two boxes may overlap).
@@ -287,10 +271,10 @@ class PoseEstimator:
             first_here = len(results)
             while len(results) < max_instances:
                 scene_idx = np.flatnonzero(active)
-                best = self._search(scene, region_mm, feats, scene_idx, search)
+                best = search.best(scene, region_mm, feats, scene_idx)
                 if best is None:
                     break
-                pose = _pose_result(entry, len(results), best)
+                pose = pose_result(entry, len(results), best)
                 if pose.confidence < min_confidence or (results and pose.confidence < self.instance_threshold):
                     break
                 results.append(pose)
@@ -298,91 +282,32 @@ class PoseEstimator:
                 posed = obj_points @ pose.R.T + pose.t
                 accepted.append(posed)
                 active[scene_idx[_points_near(region_mm[scene_idx], posed, removal_mm)]] = False
-            if self.cfg.recentre and crop is not None and scene.crop_source is not None and len(results) > first_here:
-                better = self._recentred(scene, crop, results[first_here], search)
-                if better is not None and better.confidence > results[first_here].confidence:
-                    results[first_here] = better
-                    accepted[first_here] = obj_points @ better.R.T + better.t
+            if crop is None or scene.crop_source is None:
+                continue
+            # The crop's first pose again from crops cut elsewhere in the box; later instances of
+            # the region keep the poses found beside the first one.
+            first = results[first_here] if len(results) > first_here else None
+            if first is not None and self.cfg.recentre:
+                again = search.recentred(scene, crop, first)
+                first = again if again is not None and again.confidence > first.confidence else first
+            # Fall back when the pose is probably wrong, or when the crop gave none and the
+            # object may still have an instance here.
+            doubtful = first.confidence < self.instance_threshold if first is not None else len(results) < max_instances
+            if self.cfg.fallback and doubtful:
+                other = search.fallback(scene, crop, first_here)
+                if other is not None and (first is None or other.confidence > first.confidence):
+                    first = other
+            if first is None:
+                continue
+            if len(results) == first_here:  # only the fallback found a pose here: the loop's rules
+                if first.confidence < min_confidence or (results and first.confidence < self.instance_threshold):
+                    continue
+                results.append(first)
+                accepted.append(obj_points @ first.R.T + first.t)
+            elif first is not results[first_here]:
+                results[first_here] = first
+                accepted[first_here] = obj_points @ first.R.T + first.t
         return results
-
-    def _search(
-        self, scene: PreparedScene, region_mm: np.ndarray, feats: torch.Tensor, scene_idx: np.ndarray, search: _Search,
-    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None:
-        """Match the object against the region's points `scene_idx`, register, verify: the most
-        confident (confidence, R, t, evidence, inliers), or None when there is no pose."""
-        if len(scene_idx) < 3:
-            return None
-        start = time.perf_counter()
-        sub_feats = feats[torch.as_tensor(scene_idx, device=feats.device)]
-        pairs = mutual_nearest(search.entry.features, sub_feats, budget_mb=self.cfg.matching_budget_mb, top_k=self.cfg.matching_top_k)
-        pairs = pairs.cpu().numpy()
-        candidates = register_hypotheses(search.obj_points, region_mm[scene_idx].astype(np.float64), pairs, search.reg_cfg)
-        # Verification (timed with the registration it completes): of the candidate poses, the one
-        # the depth image supports best; with refine, ICP polishes the most confident few and the
-        # best of those wins.
-        args = (search.obj_points, search.obj_normals, search.spacing_mm, len(pairs))
-        scored = [self._score(scene, reg, reg.R, reg.t, *args) for reg in candidates] if candidates[0].ok else []
-        search.timings["registration"] += (time.perf_counter() - start) * 1e3
-        if not scored:
-            return None
-        if search.refine:
-            order = sorted(range(len(scored)), key=lambda i: -scored[i][0])[: self.cfg.refine_hypotheses]
-            start = time.perf_counter()
-            scored = [
-                self._score(scene, candidates[i], *self._refine(scene, search.obj_points, search.obj_normals, scored[i][1], scored[i][2]), *args)
-                for i in order
-            ]
-            search.timings["refine"] += (time.perf_counter() - start) * 1e3
-        return max(scored, key=lambda c: c[0])
-
-    def _recentred(self, scene: PreparedScene, crop: SceneCrop, pose: PoseResult, search: _Search) -> PoseResult | None:
-        """The pose found again in a crop of the same box centred on `pose`'s posed model (its
-        bounding-box centre, where training centred its crops), or None when there is none."""
-        lo, hi = search.obj_points.min(0), search.obj_points.max(0)
-        centre = pose.R @ (0.5 * (lo + hi)) + pose.t
-        if crop.centre_mm is not None and np.linalg.norm(centre - crop.centre_mm) < self.cfg.recentre_min_shift * search.entry.diameter_mm:
-            return None  # about the crop already searched
-        rng = np.random.default_rng(self.cfg.seed)  # the same crop for the same pose, whatever ran before
-        assert scene.crop_source is not None
-        # Timed: the cut and the network pass; the search counts in registration, as the first one's.
-        start = time.perf_counter()
-        new = cut_crop(*scene.crop_source, None, Detection(crop.object_id, crop.bbox), self.bundle, rng, centre=centre)
-        region = in_box_region(new, self._cloud_features([new])[0]) if new is not None and new.in_box.any() else None
-        search.timings["recentre"] += (time.perf_counter() - start) * 1e3
-        if region is None:
-            return None
-        region_mm, feats, _ = region
-        best = self._search(scene, region_mm, feats, np.arange(len(region_mm)), search)
-        return None if best is None else _pose_result(search.entry, pose.instance, best)
-
-    def _score(
-        self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray,
-        obj_points: np.ndarray, obj_normals: np.ndarray, spacing_mm: float, n_pairs: int,
-    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, int]:
-        """(confidence, R, t, evidence features, inliers) of the pose (R, t) found by `reg`."""
-        features = confidence_features(
-            reg, obj_points, obj_normals, R, t, scene.depth_mm, scene.K,
-            tol_mm=self.cfg.inlier_voxels * self.bundle.preprocess.voxel_mm, n_pairs=n_pairs, spacing_mm=spacing_mm,
-        )
-        return float(self.confidence_model(features)), R, t, features, reg.inlier_count
-
-    def _refine(self, scene: PreparedScene, obj_points: np.ndarray, obj_normals: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Point-to-plane ICP of the model against the full-resolution depth around the pose."""
-        posed = obj_points @ R.T + t
-        lo, hi = posed.min(0), posed.max(0)
-        margin = 0.25 * float(np.linalg.norm(hi - lo))
-        if scene.full_cloud_mm is None:  # back-projected once per frame, however many poses refine
-            scene.full_cloud_mm = backproject(scene.depth_mm, scene.K, 1.0).points_mm
-        cloud = scene.full_cloud_mm
-        keep = np.all((cloud >= lo - margin) & (cloud <= hi + margin), axis=1)
-        if keep.sum() < 10:
-            return R, t
-        voxel = self.bundle.preprocess.voxel_mm
-        R2, t2, fitness, _ = refine_icp(
-            obj_points, obj_normals, cloud[keep].astype(np.float64), R, t,
-            max_distance_mm=self.cfg.icp_distance_voxels * voxel, iterations=self.cfg.icp_iterations,
-        )
-        return (R2, t2) if fitness > 0 else (R, t)
 
     def estimate(self, frame: Frame, **kwargs) -> EstimateResult:
         """prepare + scene_features + solve for one frame."""
@@ -394,29 +319,6 @@ class PoseEstimator:
         timings = {"preprocess": scene.timings_ms["preprocess"], "network": network_ms, **timings}
         timings["total"] = sum(timings.values())
         return EstimateResult(poses=poses, not_found=not_found, timings_ms=timings)
-
-
-@dataclass
-class _Search:
-    """What every search for one object shares: its model arrays, the RANSAC settings, whether
-    to refine, and the timings it adds to (ms)."""
-
-    entry: ObjectEntry
-    obj_points: np.ndarray
-    obj_normals: np.ndarray
-    spacing_mm: float
-    reg_cfg: RegistrationConfig
-    refine: bool
-    timings: dict[str, float]
-
-
-def _pose_result(entry: ObjectEntry, instance: int, best: tuple[float, np.ndarray, np.ndarray, np.ndarray, int]) -> PoseResult:
-    """The PoseResult of a search's best (confidence, R, t, evidence, inliers)."""
-    confidence, R, t, features, inlier_count = best
-    return PoseResult(
-        entry.id, entry.name, instance, np.asarray(R, np.float64), np.asarray(t, np.float64),
-        confidence, int(inlier_count), tuple(float(v) for v in features),
-    )
 
 
 def _points_near(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = ["EstimatorConfig", "parse_estimator_settings"]
 
@@ -45,9 +45,23 @@ class EstimatorConfig(BaseModel):
     # Skip the second crop when the pose's centre lies within this many diameters of the first
     # crop's centre (the same crop again, but for the voxel sampling).
     recentre_min_shift: float = Field(0.0, ge=0)
+    # When a crop's pose scores below the checkpoint's calibrated decision threshold (probably
+    # wrong: the crop may sit off the object), crops of the same box at other centres
+    # (`fcgf6d.crops.fallback_centres`) are searched too, each re-centred when `recentre` is on,
+    # and the most confident pose wins. Held-out, lmo@9: about one crop in seven falls back.
+    fallback: bool = False
+    fallback_ray_quantiles: list[Annotated[float, Field(ge=0, le=1)]] = [0.5]
+    fallback_depth_bands: list[tuple[Annotated[float, Field(ge=0, le=1)], Annotated[float, Field(ge=0, le=1)]]] = [(0.5, 1.0)]
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
     seed: int = 0
+
+    @model_validator(mode="after")
+    def _bands_ordered(self) -> EstimatorConfig:
+        bad = [band for band in self.fallback_depth_bands if band[0] >= band[1]]
+        if bad:
+            raise ValueError(f"fallback_depth_bands must be (lo, hi) quantiles with lo < hi, got {bad}")
+        return self
 
 
 def parse_estimator_settings(text: str) -> dict[str, Any]:

@@ -62,7 +62,7 @@ class PreparedScene:
     full_cloud_mm: (P, 3) float32 every depth pixel back-projected, made on first use by ICP.
     has_whole: False when only the crops were prepared (M = 0): every requested object had one.
     crop_source: (points_mm, colors, pixels) of the full-resolution cloud the crops were cut
-        from, kept when the estimator re-centres crops (`EstimatorConfig.recentre`).
+        from, kept when the estimator cuts more crops (`EstimatorConfig.recentre`, `fallback`).
     """
 
     points_mm: np.ndarray

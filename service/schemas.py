@@ -74,6 +74,8 @@ class Timings(BaseModel):
     registration: float
     total: float
     refine: float | None = Field(None, description="present when refine was requested")
+    recentre: float | None = Field(None, description="extension: re-centred crops' cut and network pass, when the model recentres")
+    fallback: float | None = Field(None, description="extension: fallback crops' cut and network pass, when the model falls back")
     queue: float | None = Field(None, description="extension: wait for a network pass")
     batch_size: int | None = Field(None, description="extension: frames in this request's network pass")
 

@@ -271,3 +271,52 @@ def test_a_frame_whose_objects_all_have_crops_sends_only_the_crops_through_the_n
     assert len(poses) == 1 and _errors(poses, frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
     with pytest.raises(ValueError, match=rf"objects \[{other}\] have no crop"):
         estimator.solve(crops_only, feats_alone, objects=[twice, other], detections=[det])
+
+
+class _OracleCrops(PoseEstimator):
+    """The estimator with the oracle in place of the scene network for the crops it cuts itself
+    (re-centred and fallback crops), as the tests above put it in place for the first pass."""
+
+    def __init__(self, bundle: ModelBundle, cfg: EstimatorConfig, oracle) -> None:
+        super().__init__(bundle, cfg)
+        self.oracle = oracle
+
+    def _cloud_features(self, clouds):
+        return [self.oracle(cloud) for cloud in clouds]
+
+
+def test_a_doubtful_crop_falls_back_to_crops_at_other_centres(scene) -> None:
+    """A first crop whose features carry no signal (random) gives no pose or a doubtful one; with
+    `fallback` the crops at the fallback centres (oracle features) find the object and replace
+    it, their cut and network pass timed as `fallback`. A confident first pose is left alone."""
+    frame, catalogue, twice = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(6))
+    bundle = _crop_bundle(bundle, "full")
+    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
+    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    diameter = bundle.objects[twice].diameter_mm
+    answers = {}
+    for fallback in (False, True):
+        estimator = _OracleCrops(bundle, EstimatorConfig(ransac_iterations=3000, fallback=fallback), oracle)
+        prepared = estimator.prepare(rgbd, [det], objects=[twice])
+        assert (prepared.crop_source is not None) == fallback
+        for first_pass in ("random", "oracle"):
+            feats = estimator.scene_features([prepared])[0]  # the oracle, through _cloud_features
+            if first_pass == "random":
+                noise = np.random.default_rng(7).normal(size=(len(prepared.crops[0].points_mm), FEATURE_DIM))
+                feats.crops = [torch.from_numpy((noise / np.sqrt(FEATURE_DIM)).astype(np.float32))]
+            poses, _, timings = estimator.solve(prepared, feats, objects=[twice], detections=[det])
+            assert ("fallback" in timings) == fallback, timings
+            answers[fallback, first_pass] = (poses[0] if poses else None, timings.get("fallback"))
+    threshold = PoseEstimator(bundle).instance_threshold
+    wrong, _ = answers[False, "random"]
+    assert wrong is None or (wrong.confidence < threshold and _errors([wrong], frame, bundle, twice)[0] > 0.1 * diameter)
+    rescued, fallback_ms = answers[True, "random"]
+    assert rescued.confidence > threshold and _errors([rescued], frame, bundle, twice)[0] < 0.1 * diameter
+    assert fallback_ms > 0.0
+    (confident, _), (kept, untouched_ms) = answers[False, "oracle"], answers[True, "oracle"]
+    assert confident.confidence > threshold and untouched_ms == 0.0
+    # The same pose (the oracle's clutter features are fresh draws on each call).
+    np.testing.assert_allclose(kept.R, confident.R, atol=1e-9)
+    np.testing.assert_allclose(kept.t, confident.t, atol=1e-6)

@@ -1,0 +1,167 @@
+"""One object's pose search: match its features against a region's, register, verify (and refine).
+
+`ObjectSearch` also runs the passes that cut a fresh crop of the same detection box, put it
+through the scene network and search it: re-centred on a found pose (`EstimatorConfig.recentre`)
+and, for doubtful poses, at fallback centres (`EstimatorConfig.fallback`). The estimator
+(`fcgf6d.estimator`) makes one per object and request.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from fcgf6d.bundle import ModelBundle, ObjectEntry
+from fcgf6d.crops import cut_crop, fallback_centres, in_box_region
+from fcgf6d.estimator_config import EstimatorConfig
+from fcgf6d.frames import Detection, PoseResult, PreparedScene, SceneCrop
+from fcgf6d.geometry import backproject
+from fcgf6d.matching import mutual_nearest
+from fcgf6d.registration import (
+    ConfidenceModel,
+    Registration,
+    RegistrationConfig,
+    confidence_features,
+    point_spacing_mm,
+    refine_icp,
+    register_hypotheses,
+)
+
+__all__ = ["Best", "CloudFeatures", "ObjectSearch", "pose_result"]
+
+# A search's most confident candidate: (confidence, R (3, 3), t (3,) mm, evidence, inliers).
+Best = tuple[float, np.ndarray, np.ndarray, np.ndarray, int]
+# The scene network on fresh crops: one (C_i, F) feature tensor per crop, on the device.
+CloudFeatures = Callable[[Sequence[SceneCrop]], list[torch.Tensor]]
+
+
+class ObjectSearch:
+    """Searches for one object: its model arrays, the RANSAC settings and the stage timings (ms)
+    it adds to are shared by every search of a request (instances, regions, extra crops)."""
+
+    def __init__(
+        self, bundle: ModelBundle, cfg: EstimatorConfig, confidence_model: ConfidenceModel, entry: ObjectEntry,
+        cloud_features: CloudFeatures, refine: bool, timings: dict[str, float],
+    ) -> None:
+        self.bundle, self.cfg, self.confidence_model, self.entry = bundle, cfg, confidence_model, entry
+        self.cloud_features, self.refine, self.timings = cloud_features, refine, timings
+        self.obj_points = entry.points_mm.cpu().numpy().astype(np.float64)
+        self.obj_normals = entry.normals.cpu().numpy().astype(np.float64)
+        self.spacing_mm = point_spacing_mm(self.obj_points)  # once per object, not once per scored pose
+        lo, hi = self.obj_points.min(0), self.obj_points.max(0)
+        self.box_centre_mm = 0.5 * (lo + hi)  # where training centred its crops, in model coordinates
+        voxel = bundle.preprocess.voxel_mm
+        self.tol_mm = cfg.inlier_voxels * voxel
+        self.reg_cfg = RegistrationConfig(
+            backend=cfg.registration_backend,
+            inlier_distance_mm=self.tol_mm,
+            max_iterations=cfg.ransac_iterations,
+            seed=cfg.seed,
+            hypotheses=cfg.hypotheses,
+            sampling=cfg.sampling,
+            # The batched torch RANSAC runs where the network runs (the GPU when there is one).
+            device=bundle.device.type if cfg.registration_backend == "torch" else None,
+        )
+
+    def best(self, scene: PreparedScene, region_mm: np.ndarray, feats: torch.Tensor, scene_idx: np.ndarray) -> Best | None:
+        """Match the object against the region's points `scene_idx` (region_mm (C, 3) mm, feats
+        (C, F)), register, verify: the most confident candidate, or None when there is no pose."""
+        if len(scene_idx) < 3:
+            return None
+        start = time.perf_counter()
+        sub_feats = feats[torch.as_tensor(scene_idx, device=feats.device)]
+        pairs = mutual_nearest(self.entry.features, sub_feats, budget_mb=self.cfg.matching_budget_mb, top_k=self.cfg.matching_top_k)
+        pairs = pairs.cpu().numpy()
+        candidates = register_hypotheses(self.obj_points, region_mm[scene_idx].astype(np.float64), pairs, self.reg_cfg)
+        # Verification (timed with the registration it completes): of the candidate poses, the one
+        # the depth image supports best; with refine, ICP polishes the most confident few and the
+        # best of those wins.
+        scored = [self._score(scene, reg, reg.R, reg.t, len(pairs)) for reg in candidates] if candidates[0].ok else []
+        self.timings["registration"] += (time.perf_counter() - start) * 1e3
+        if not scored:
+            return None
+        if self.refine:
+            order = sorted(range(len(scored)), key=lambda i: -scored[i][0])[: self.cfg.refine_hypotheses]
+            start = time.perf_counter()
+            scored = [self._score(scene, candidates[i], *self._refined(scene, scored[i][1], scored[i][2]), len(pairs)) for i in order]
+            self.timings["refine"] += (time.perf_counter() - start) * 1e3
+        return max(scored, key=lambda c: c[0])
+
+    def recentred(self, scene: PreparedScene, crop: SceneCrop, pose: PoseResult) -> PoseResult | None:
+        """The pose found again in a crop of the same box centred on `pose`'s posed model (its
+        bounding-box centre, where training centred its crops), or None when there is none."""
+        centre = pose.R @ self.box_centre_mm + pose.t
+        if crop.centre_mm is not None and np.linalg.norm(centre - crop.centre_mm) < self.cfg.recentre_min_shift * self.entry.diameter_mm:
+            return None  # about the crop already searched
+        return self._in_fresh_crop(scene, crop, centre, pose.instance, "recentre")
+
+    def fallback(self, scene: PreparedScene, crop: SceneCrop, instance: int) -> PoseResult | None:
+        """The most confident pose of crops of the same box cut at the fallback centres
+        (`fcgf6d.crops.fallback_centres`), each re-centred on its pose when `recentre` is on."""
+        assert scene.crop_source is not None
+        points_mm, _, pixels = scene.crop_source
+        found: PoseResult | None = None
+        centres = fallback_centres(
+            points_mm, pixels, crop.bbox, scene.K, self.entry.diameter_mm, self.cfg.fallback_ray_quantiles, self.cfg.fallback_depth_bands,
+        )
+        for centre in centres:
+            pose = self._in_fresh_crop(scene, crop, centre, instance, "fallback")
+            if pose is not None and self.cfg.recentre:
+                again = self._in_fresh_crop(scene, crop, pose.R @ self.box_centre_mm + pose.t, instance, "fallback")
+                pose = again if again is not None and again.confidence > pose.confidence else pose
+            if pose is not None and (found is None or pose.confidence > found.confidence):
+                found = pose
+        return found
+
+    def _in_fresh_crop(self, scene: PreparedScene, crop: SceneCrop, centre_mm: np.ndarray, instance: int, stage: str) -> PoseResult | None:
+        """The pose in a crop of `crop`'s box cut around centre_mm (3,) from the full-resolution
+        cloud. The cut and the network pass count in `stage`, the search in registration."""
+        assert scene.crop_source is not None
+        rng = np.random.default_rng(self.cfg.seed)  # the same crop for the same centre, whatever ran before
+        start = time.perf_counter()
+        new = cut_crop(*scene.crop_source, None, Detection(crop.object_id, crop.bbox), self.bundle, rng, centre=centre_mm)
+        region = in_box_region(new, self.cloud_features([new])[0]) if new is not None and new.in_box.any() else None
+        self.timings[stage] += (time.perf_counter() - start) * 1e3
+        if region is None:
+            return None
+        region_mm, feats, _ = region
+        found = self.best(scene, region_mm, feats, np.arange(len(region_mm)))
+        return None if found is None else pose_result(self.entry, instance, found)
+
+    def _score(self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray, n_pairs: int) -> Best:
+        """The candidate (confidence, R, t, evidence, inliers) of the pose (R, t) found by `reg`."""
+        features = confidence_features(
+            reg, self.obj_points, self.obj_normals, R, t, scene.depth_mm, scene.K,
+            tol_mm=self.tol_mm, n_pairs=n_pairs, spacing_mm=self.spacing_mm,
+        )
+        return float(self.confidence_model(features)), R, t, features, reg.inlier_count
+
+    def _refined(self, scene: PreparedScene, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Point-to-plane ICP of the model against the full-resolution depth around the pose."""
+        posed = self.obj_points @ R.T + t
+        lo, hi = posed.min(0), posed.max(0)
+        margin = 0.25 * float(np.linalg.norm(hi - lo))
+        if scene.full_cloud_mm is None:  # back-projected once per frame, however many poses refine
+            scene.full_cloud_mm = backproject(scene.depth_mm, scene.K, 1.0).points_mm
+        cloud = scene.full_cloud_mm
+        keep = np.all((cloud >= lo - margin) & (cloud <= hi + margin), axis=1)
+        if keep.sum() < 10:
+            return R, t
+        voxel = self.bundle.preprocess.voxel_mm
+        R2, t2, fitness, _ = refine_icp(
+            self.obj_points, self.obj_normals, cloud[keep].astype(np.float64), R, t,
+            max_distance_mm=self.cfg.icp_distance_voxels * voxel, iterations=self.cfg.icp_iterations,
+        )
+        return (R2, t2) if fitness > 0 else (R, t)
+
+
+def pose_result(entry: ObjectEntry, instance: int, best: Best) -> PoseResult:
+    """The PoseResult of a search's best candidate."""
+    confidence, R, t, features, inlier_count = best
+    return PoseResult(
+        entry.id, entry.name, instance, np.asarray(R, np.float64), np.asarray(t, np.float64),
+        confidence, int(inlier_count), tuple(float(v) for v in features),
+    )
