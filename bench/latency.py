@@ -34,6 +34,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator  # noqa: E402
+from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, ModelStoreError, default_root  # noqa: E402
 from records import record, write_records  # noqa: E402
@@ -138,8 +139,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--whole-scene", choices=["auto", "always"], default="auto",
                         help="auto: as the service, only the crops go through the network when every object asked for "
                         "has one; always: the whole-scene sample too (the behaviour before crops-only passes)")
+    parser.add_argument("--estimator", default=None, metavar="JSON",
+                        help='estimator settings over the checkpoint\'s, e.g. \'{"recentre": false}\' (the flags above win)')
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
+    try:
+        settings = parse_estimator_settings(args.estimator) if args.estimator else {}
+    except ValueError as exc:
+        parser.error(f"--estimator: {exc}")
     if args.threads:
         torch.set_num_threads(args.threads)
     devices = (["cpu"] + (["cuda"] if torch.cuda.is_available() else [])) if args.devices == "auto" else args.devices.split(",")
@@ -155,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             except ModelStoreError as exc:
                 parser.error(f"{exc}; pass --model-store / --model, or --random-weights ARCH to bench random weights")
         overrides = {"ransac_iterations": args.ransac_iterations, "hypotheses": args.hypotheses, "solve_threads": args.solve_threads}
-        cfg = EstimatorConfig(**{k: v for k, v in overrides.items() if v is not None})
+        cfg = EstimatorConfig.model_validate({**settings, **{k: v for k, v in overrides.items() if v is not None}})
         frames = render_frames(args.models_dir, args.frames, seed=11, size=(width, height), scene_objects=args.scene_objects)
         rows, records = [], []
         for device in devices:
@@ -180,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
                            "points_seen": int(statistics.median(r["scene_points"] for r in runs))}
                     params = {"model": f"{loaded.name}@{loaded.version}", "device": device, "prior": args.prior, "objects": len(objects),
                               "whole_scene": args.whole_scene, "scene_points": n_points, "size": args.size, "threads": torch.get_num_threads(),
-                              "solve_threads": estimator.cfg.solve_threads}
+                              "solve_threads": estimator.cfg.solve_threads, "estimator": settings}
                     for stage in STAGES:
                         values = sorted(r[stage] for r in runs)
                         row[f"{stage}_ms"] = statistics.median(values)

@@ -94,6 +94,22 @@ def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
     assert p50["total_ms_p50"] >= p50["network_ms_p50"] > 0
 
 
+def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path: Path) -> None:
+    """`--estimator` lays settings over the checkpoint's: production re-centres its crops, and
+    with `recentre` off no time goes to it; the records say which settings ran."""
+    args = ["--models-dir", str(LMO_MODELS), "--objects", "1", "--scene-points", "2000", "--frames", "1", "--repeats", "1",
+            "--size", "320x240", "--devices", "cpu", "--threads", "1", "--prior", "gt"]
+    p50 = {}
+    for on in (True, False):
+        records = _run_bench("latency.py", *args, "--estimator", f'{{"recentre": {str(on).lower()}}}', out=tmp_path / f"{on}.json")
+        assert all(r["params"]["estimator"] == {"recentre": on} for r in records)
+        p50[on] = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
+    assert p50[True]["recentre_ms_p50"] > 0 and p50[False]["recentre_ms_p50"] == 0
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / "latency.py"), "--estimator", '{"recentre": 3}'],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--estimator" in proc.stderr and "recentre" in proc.stderr, proc.stderr
+
+
 def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: Path, tmp_path: Path) -> None:
     records = _run_bench("accuracy.py", "--split", str(one_frame_split), "--model", "lmo@production",
                          "--prior", "gt", "--max-frames", "1", "--threads", "1", out=tmp_path / "a.json")

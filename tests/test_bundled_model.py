@@ -78,13 +78,34 @@ def test_recentred_crops_recover_objects_a_wide_box_pulls_the_crop_off(bundle, f
     30 % per side hold more background, which pulls the box median, and so the crop, off the
     object; the second crop, centred on the posed model as in training, finds more of them."""
     assert PoseEstimator(bundle).cfg.recentre
-    plain = PoseEstimator(bundle, EstimatorConfig(recentre=False))
+    estimators = {
+        name: PoseEstimator(bundle, EstimatorConfig(recentre=name == "recentre", fallback=False)) for name in ("recentre", "plain")
+    }
     rates = {
         name: float(np.mean([ok for frame in fresh_frames for ok, _ in _solve_instances(bundle, est, frame, pad=0.3)]))
-        for name, est in (("recentre", PoseEstimator(bundle)), ("plain", plain))
+        for name, est in estimators.items()
     }
-    # Measured 28 vs 26 of the 31 instances with lmo@8's networks.
+    # Measured 28 vs 26 of the 31 instances with lmo@8's networks (no fallback crops either way).
     assert rates["recentre"] > rates["plain"], rates
+
+
+def test_fallback_crops_only_ever_replace_doubtful_poses_with_more_confident_ones(bundle, fresh_frames) -> None:
+    """Production falls back (`fallback`): a crop whose pose is below the calibrated threshold is
+    searched again at other centres. In boxes widened 30 % per side (more doubtful crops) every
+    confident pose is the one found without it, no confidence drops, and more are right."""
+    production = PoseEstimator(bundle)
+    assert production.cfg.fallback
+    without = PoseEstimator(bundle, EstimatorConfig(fallback=False))
+    on = [r for frame in fresh_frames for r in _solve_instances(bundle, production, frame, pad=0.3)]
+    off = [r for frame in fresh_frames for r in _solve_instances(bundle, without, frame, pad=0.3)]
+    threshold = production.instance_threshold
+    assert len(on) == len(off) >= 25
+    for (ok_on, conf_on), (ok_off, conf_off) in zip(on, off):
+        if conf_off is not None and conf_off >= threshold:
+            assert (ok_on, conf_on) == (ok_off, conf_off)
+        else:
+            assert conf_off is None or (conf_on is not None and conf_on >= conf_off)
+    assert sum(ok for ok, _ in on) > sum(ok for ok, _ in off), (on, off)
 
 
 def test_recentre_keeps_the_full_cloud_and_reports_its_stage_only_when_on(bundle, fresh_frames) -> None:

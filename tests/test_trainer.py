@@ -171,3 +171,29 @@ def test_crop_curriculum_grows_linearly(tiny_samples: Path) -> None:
     assert [cfg.data.crop_factor_at(s) for s in (0, 50, 100, 500)] == pytest.approx([0.5, 1.0, 1.5, 1.5])
     with pytest.raises(ValueError, match="crop"):
         tiny_config(tiny_samples, data__crop=False, data__crop_factor_start=0.5)
+
+
+def test_crop_jitter_moves_the_crop_centre_within_its_ball(tiny_samples: Path) -> None:
+    """With `augment.crop_jitter` the crop sphere is centred up to that many diameters from the
+    object's centre, as run-time crops are: the points reach past the centred radius but never
+    past radius + jitter; validation pairs (no augmentation) stay centred."""
+    import numpy as np
+
+    from fcgf6d.geometry import transform_points
+    from training.data import DrawKey, PairDataset
+
+    jitter = 0.3
+    ds = PairDataset(tiny_samples, tiny_config(tiny_samples, augment__crop_jitter=jitter), seed=5)
+    reach = []
+    for step in range(12):
+        pair = ds[DrawKey(0, epoch=0, step=step)]
+        centre = transform_points(ds.pools[pair.obj_id].centre_mm[None].astype(np.float64), pair.R, pair.t)[0]
+        reach.append(np.linalg.norm(pair.scene_points_mm - centre, axis=1).max() / pair.diameter_mm)
+    assert max(reach) <= 0.75 + jitter + 1e-6 and max(reach) > 0.75 + 0.05, reach
+    assert len(ds[DrawKey(0, epoch=0, step=0)].positives) > 0
+    plain = PairDataset(tiny_samples, tiny_config(tiny_samples, augment__crop_jitter=jitter), seed=5, augment=False)
+    pair = plain[DrawKey(0, epoch=0, step=0)]
+    centre = transform_points(plain.pools[pair.obj_id].centre_mm[None].astype(np.float64), pair.R, pair.t)[0]
+    assert np.linalg.norm(pair.scene_points_mm - centre, axis=1).max() <= 0.75 * pair.diameter_mm + 1e-3
+    with pytest.raises(ValueError, match="crop_jitter"):
+        tiny_config(tiny_samples, augment__crop_jitter=-0.1)

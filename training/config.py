@@ -131,6 +131,11 @@ class AugmentConfig(_Section):
     random_erasing: bool = True
     erase_prob: float = Field(0.5, ge=0, le=1)
     erase_radius_mm: float = Field(25.0, gt=0, description="rho")
+    # At run time a crop is centred on the median of the detection box's points, mostly within
+    # 0.3 d of the object's centre (docs/registration.md, "Re-centred detection crops").
+    crop_jitter: float = Field(
+        0.0, ge=0, description="crop centre moved uniformly within a ball of this many object diameters (0: the true centre)"
+    )
 
 
 class ModelConfig(_Section):

@@ -73,6 +73,12 @@ def _features(colors: np.ndarray, use_rgb: bool) -> np.ndarray:
     return np.ones((colors.shape[0], 1), np.float32)
 
 
+def _in_ball(rng: np.random.Generator, radius: float) -> np.ndarray:
+    """A point (3,) drawn uniformly from the ball of `radius` around the origin."""
+    direction = rng.normal(size=3)
+    return direction / np.linalg.norm(direction) * radius * rng.random() ** (1.0 / 3.0)
+
+
 def make_pair(
     frame: FrameSample,
     instance: int,
@@ -86,8 +92,9 @@ def make_pair(
 
     Args:
         crop_factor: keep only scene points within crop_factor x diameter of the object's centre
-            (None: the whole scene).
-        augment: apply colour jitter and random erasing (as configured); off for validation.
+            (None: the whole scene), moved by up to `augment.crop_jitter` diameters when augmenting.
+        augment: apply colour jitter, random erasing and crop jitter (as configured); off for
+            validation.
     """
     d, a, m = cfg.data, cfg.augment, cfg.mining
     R, t = frame.R[instance].astype(np.float64), frame.t[instance].astype(np.float64)
@@ -104,6 +111,8 @@ def make_pair(
     pts, cols, labels = frame.points_mm, frame.colors, frame.labels
     if crop_factor is not None:
         centre = pool.centre_mm.astype(np.float64) @ R.T + t
+        if augment and a.crop_jitter > 0:
+            centre = centre + _in_ball(rng, a.crop_jitter * pool.diameter_mm)
         keep = ((pts - centre.astype(np.float32)) ** 2).sum(1) <= np.float32(crop_factor * pool.diameter_mm) ** 2
         pts, cols, labels = pts[keep], cols[keep], labels[keep]
     svox = voxelize(pts, d.voxel_mm, mode="random", rng=rng)
