@@ -113,19 +113,20 @@ def test_fallback_crops_only_ever_replace_doubtful_poses_with_more_confident_one
     assert raised >= 1, (on, off)
 
 
-def test_recentre_keeps_the_full_cloud_and_reports_its_stage_only_when_on(bundle, fresh_frames) -> None:
-    """With recentre the prepared scene keeps the full-resolution cloud for the second crops and
-    the timings gain a `recentre` stage; without it neither (the memory and the key stay out)."""
+def test_extra_crops_keep_the_full_cloud_and_report_their_stages_only_when_on(bundle, fresh_frames) -> None:
+    """With recentre or fallback the prepared scene keeps the full-resolution cloud for the extra
+    crops, and the timings gain a `recentre` / `fallback` stage for each that is on; with both off
+    neither (the memory and the keys stay out)."""
     frame = fresh_frames[0]
     inst = next(i for i in frame.instances if i.visib_fract >= 0.5)
     detections = [Detection(inst.obj_id, gt_box(np.asarray(inst.mask_visib)))]
-    for on in (True, False):
-        estimator = PoseEstimator(bundle, EstimatorConfig(recentre=on))
+    for recentre, fallback in ((True, False), (False, True), (False, False)):
+        estimator = PoseEstimator(bundle, EstimatorConfig(recentre=recentre, fallback=fallback))
         scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections, objects=[inst.obj_id])
-        assert (scene.crop_source is not None) == on
+        assert (scene.crop_source is not None) == (recentre or fallback)
         _, _, timings = estimator.solve(scene, estimator.scene_features([scene])[0], objects=[inst.obj_id], detections=detections)
-        assert ("recentre" in timings) == on, timings
-        if on:
+        assert ("recentre" in timings) == recentre and ("fallback" in timings) == fallback, timings
+        if recentre:
             assert timings["recentre"] > 0.0
 
 
