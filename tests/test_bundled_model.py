@@ -73,10 +73,12 @@ def _solve_instances(bundle, estimator: PoseEstimator, frame, pad: float = 0.0) 
     return results
 
 
-def test_recentred_crops_recover_objects_a_wide_box_pulls_the_crop_off(bundle, fresh_frames) -> None:
-    """Production re-centres each detection crop on its first pose (`recentre`). Boxes widened by
+def test_recentred_crops_recover_objects_a_wide_box_pulls_the_crop_off(fresh_frames) -> None:
+    """`lmo@9` re-centres each detection crop on its first pose (`recentre`). Boxes widened by
     30 % per side hold more background, which pulls the box median, and so the crop, off the
-    object; the second crop, centred on the posed model as in training, finds more of them."""
+    object; the second crop, centred on the posed model as in training, finds more of them.
+    (Production's networks were trained on jittered crops and leave `recentre` off.)"""
+    bundle = load_bundle_from_store(ModelStore(default_root()), "lmo@9", "cpu")
     assert PoseEstimator(bundle).cfg.recentre
     estimators = {
         name: PoseEstimator(bundle, EstimatorConfig(recentre=name == "recentre", fallback=False)) for name in ("recentre", "plain")
@@ -108,8 +110,8 @@ def test_fallback_crops_only_ever_replace_doubtful_poses_with_more_confident_one
         assert conf_off is None or (conf_on is not None and conf_on >= conf_off)
         assert ok_on or not ok_off
         raised += conf_on is not None and conf_on >= threshold
-    # Measured with lmo@10 on these 31 instances: two doubtful poses, 0.04 -> 0.15 (still
-    # doubtful) and 0.33 -> 0.84; 29 right either way.
+    # Measured on these 31 instances: lmo@12 has two doubtful poses, 0.06 -> 0.11 (still doubtful)
+    # and 0.47 -> 0.71, 30 right either way; lmo@10 0.04 -> 0.15 and 0.33 -> 0.84, 29 right.
     assert raised >= 1, (on, off)
 
 
@@ -139,7 +141,7 @@ def test_bundled_model_finds_poses_on_fresh_renders(bundle, fresh_frames) -> Non
     estimators = {"full": PoseEstimator(bundle), "sampled": PoseEstimator(sampled_bundle)}
     results = {mode: [r for frame in fresh_frames for r in _solve_instances(bundle, est, frame)] for mode, est in estimators.items()}
     rate = {mode: float(np.mean([ok for ok, _ in found])) for mode, found in results.items()}
-    # Measured 0.94 (full) and 0.68 (sampled) on these 31 instances with lmo@8, 0.84 and 0.71 with
+    # Measured 0.97 (full, 30 of 31) with lmo@12; 0.94 (full) and 0.68 (sampled) on these 31 instances with lmo@8, 0.84 and 0.71 with
     # lmo@7, 0.90 and 0.65 with lmo@6 (10,000 RANSAC hypotheses), 0.81 and 0.61 with lmo@5;
     # random features give ~0.
     assert len(results["full"]) >= 25 and rate["full"] >= MIN_SUCCESS, rate
