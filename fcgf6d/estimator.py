@@ -31,7 +31,7 @@ from fcgf6d.frames import (
 )
 from fcgf6d.geometry import backproject, fill_depth_holes, sample_indices, voxelize
 from fcgf6d.registration import ConfidenceModel
-from fcgf6d.search import ObjectSearch, pose_result
+from fcgf6d.search import ObjectSearch, more_confident, pose_result
 
 __all__ = [
     "Detection",
@@ -288,15 +288,12 @@ class PoseEstimator:
             # the region keep the poses found beside the first one.
             first = results[first_here] if len(results) > first_here else None
             if first is not None and self.cfg.recentre:
-                again = search.recentred(scene, crop, first)
-                first = again if again is not None and again.confidence > first.confidence else first
+                first = more_confident(first, search.recentred(scene, crop, first))
             # Fall back when the pose is probably wrong, or when the crop gave none and the
             # object may still have an instance here.
             doubtful = first.confidence < self.instance_threshold if first is not None else len(results) < max_instances
             if self.cfg.fallback and doubtful:
-                other = search.fallback(scene, crop, first_here)
-                if other is not None and (first is None or other.confidence > first.confidence):
-                    first = other
+                first = more_confident(first, search.fallback(scene, crop, first_here))
             if first is None:
                 continue
             if len(results) == first_here:  # only the fallback found a pose here: the loop's rules

@@ -30,7 +30,7 @@ from fcgf6d.registration import (
     register_hypotheses,
 )
 
-__all__ = ["Best", "CloudFeatures", "ObjectSearch", "pose_result"]
+__all__ = ["Best", "CloudFeatures", "ObjectSearch", "more_confident", "pose_result"]
 
 # A search's most confident candidate: (confidence, R (3, 3), t (3,) mm, evidence, inliers).
 Best = tuple[float, np.ndarray, np.ndarray, np.ndarray, int]
@@ -93,7 +93,7 @@ class ObjectSearch:
     def recentred(self, scene: PreparedScene, crop: SceneCrop, pose: PoseResult) -> PoseResult | None:
         """The pose found again in a crop of the same box centred on `pose`'s posed model (its
         bounding-box centre, where training centred its crops), or None when there is none."""
-        centre = pose.R @ self.box_centre_mm + pose.t
+        centre = self._posed_centre(pose)
         if crop.centre_mm is not None and np.linalg.norm(centre - crop.centre_mm) < self.cfg.recentre_min_shift * self.entry.diameter_mm:
             return None  # about the crop already searched
         return self._in_fresh_crop(scene, crop, centre, pose.instance, "recentre")
@@ -110,11 +110,13 @@ class ObjectSearch:
         for centre in centres:
             pose = self._in_fresh_crop(scene, crop, centre, instance, "fallback")
             if pose is not None and self.cfg.recentre:
-                again = self._in_fresh_crop(scene, crop, pose.R @ self.box_centre_mm + pose.t, instance, "fallback")
-                pose = again if again is not None and again.confidence > pose.confidence else pose
-            if pose is not None and (found is None or pose.confidence > found.confidence):
-                found = pose
+                pose = more_confident(pose, self._in_fresh_crop(scene, crop, self._posed_centre(pose), instance, "fallback"))
+            found = more_confident(found, pose)
         return found
+
+    def _posed_centre(self, pose: PoseResult) -> np.ndarray:
+        """(3,) mm: the centre of the model's bounding box under `pose`, where training centred its crops."""
+        return pose.R @ self.box_centre_mm + pose.t
 
     def _in_fresh_crop(self, scene: PreparedScene, crop: SceneCrop, centre_mm: np.ndarray, instance: int, stage: str) -> PoseResult | None:
         """The pose in a crop of `crop`'s box cut around centre_mm (3,) from the full-resolution
@@ -156,6 +158,14 @@ class ObjectSearch:
             max_distance_mm=self.cfg.icp_distance_voxels * voxel, iterations=self.cfg.icp_iterations,
         )
         return (R2, t2) if fitness > 0 else (R, t)
+
+
+def more_confident(current: PoseResult | None, challenger: PoseResult | None) -> PoseResult | None:
+    """`challenger` when it is strictly more confident than `current` (or `current` is None),
+    else `current`: a later search replaces an earlier pose only by beating it."""
+    if challenger is not None and (current is None or challenger.confidence > current.confidence):
+        return challenger
+    return current
 
 
 def pose_result(entry: ObjectEntry, instance: int, best: Best) -> PoseResult:
