@@ -37,7 +37,8 @@ def cut_crop(
     # The median of the box's points lands near the object when it fills most of its box;
     # background and occluders pull it off (training centred its crops on the true centre),
     # which is what `recentre` mends once a pose is known (docs/registration.md).
-    centre = np.median(points_mm[in_box], axis=0) if centre is None else centre
+    if centre is None:
+        centre = det.centre_mm if det.centre_mm is not None else np.median(points_mm[in_box], axis=0)
     radius = float(pre.crop_factor) * entry.diameter_mm
     inside = np.flatnonzero(((points_mm - centre) ** 2).sum(1) <= radius**2)
     if coords is None:

@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry
 from fcgf6d.crops import crops_of, cut_crop, in_box_region
+from fcgf6d.detection_free import choose_instances, search_proposals
 from fcgf6d.estimator_config import EstimatorConfig
 from fcgf6d.features import compute_features
 from fcgf6d.frames import (
@@ -30,6 +31,7 @@ from fcgf6d.frames import (
     points_in_boxes,
 )
 from fcgf6d.geometry import backproject, fill_depth_holes, sample_indices, voxelize
+from fcgf6d.proposals import chroma_histogram, object_proposals, proposal_detections
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search import ObjectSearch, more_confident, pose_result
 
@@ -48,7 +50,7 @@ __all__ = [
 
 
 # The stages `solve` times (ms); refine, recentre and fallback only when they run.
-_SOLVE_STAGES = ("registration", "refine", "recentre", "fallback")
+_SOLVE_STAGES = ("registration", "refine", "recentre", "fallback", "proposal_crops")
 
 
 class PoseEstimator:
@@ -69,6 +71,10 @@ class PoseEstimator:
         # Second and later instances must pass the calibrated decision threshold, so that the
         # greedy search stops at clutter instead of returning max_instances poses every time.
         self.instance_threshold = float(calibrated["threshold"]) if calibrated else 0.5
+        # Each object's colour, as the proposals compare it with a frame's (computed once).
+        self.chroma = {
+            obj_id: chroma_histogram(entry.colors.cpu().numpy(), self.cfg.proposal.chroma_bins) for obj_id, entry in bundle.objects.items()
+        }
 
     def prepare(
         self,
@@ -103,13 +109,25 @@ class PoseEstimator:
         keep = cloud.points_mm[:, 2] <= pre.max_depth_mm
         points, colors, pixels = cloud.points_mm[keep], cloud.colors[keep], cloud.pixels[keep]
         crops: list[SceneCrop] = []
-        if pre.crop_factor is not None and pre.crop_resolution == "full":
+        wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
+        proposals = None
+        uses_crops = pre.crop_factor is not None and pre.crop_resolution == "full"
+        if not detections and uses_crops and self.cfg.proposals:
+            proposal_start = time.perf_counter()
+            searched = sorted(wanted) if wanted is not None else sorted(self.bundle.objects)
+            proposals = object_proposals(
+                points, colors, frame.K, depth_mm.shape,
+                [(i, self.bundle.objects[i].diameter_mm, self.chroma[i]) for i in searched],
+                self.cfg.proposals_per_object, self.cfg.proposal,
+            )
+            detections = proposal_detections(proposals, 0)
+            proposals_ms = (time.perf_counter() - proposal_start) * 1e3
+        if uses_crops:
             # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
             # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
             crops = [c for det in detections if (c := cut_crop(points, colors, pixels, None, det, self.bundle, crop_rng)) is not None]
-        crop_source = (points, colors, pixels) if crops and (self.cfg.recentre or self.cfg.fallback) else None
-        wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
-        has_whole = not (wanted is not None and crops and wanted <= {c.object_id for c in crops})
+        crop_source = (points, colors, pixels) if proposals is not None or (crops and (self.cfg.recentre or self.cfg.fallback)) else None
+        has_whole = proposals is None and not (wanted is not None and crops and wanted <= {c.object_id for c in crops})
         if has_whole:
             # Voxelise first, then sample voxels: V_S counts occupied voxels, as the network sees them.
             vox = voxelize(points, pre.voxel_mm, mode="random", rng=rng)
@@ -127,11 +145,15 @@ class PoseEstimator:
             crops=crops,
             has_whole=has_whole,
             crop_source=crop_source,
+            proposals=proposals,
         )
         if pre.crop_factor is not None and pre.crop_resolution == "sampled":
             source = (prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)
             prepared.crops = [c for det in detections if (c := cut_crop(*source, det, self.bundle, crop_rng)) is not None]
         prepared.timings_ms["preprocess"] = (time.perf_counter() - start) * 1e3
+        if proposals is not None:
+            prepared.timings_ms["proposals"] = proposals_ms
+            prepared.timings_ms["preprocess"] -= proposals_ms
         return prepared
 
     def scene_features(self, scenes: Sequence[PreparedScene]) -> list[SceneFeatures]:
@@ -202,6 +224,8 @@ class PoseEstimator:
         boxes: dict[int, list[tuple[float, float, float, float]]] = {}
         for det in detections:
             boxes.setdefault(int(det.object_id), []).append(det.bbox)
+        if scene.proposals is not None:
+            return self._solve_proposals(scene, scene_feats, entries, max_instances, min_confidence, refine)
         if not scene.has_whole:
             uncropped = [e.id for e in entries if not crops_of(scene, e.id, boxes.get(e.id))]
             if uncropped:
@@ -232,7 +256,33 @@ class PoseEstimator:
             timings.pop("recentre")
         if not self.cfg.fallback:
             timings.pop("fallback")
+        timings.pop("proposal_crops")
         return poses, not_found, timings
+
+    def _solve_proposals(
+        self, scene: PreparedScene, scene_feats: SceneFeatures, entries: list[ObjectEntry], max_instances: int, min_confidence: float, refine: bool
+    ) -> tuple[list[PoseResult], list[int], dict[str, float]]:
+        """`solve` for a scene prepared without detections: each object's proposal crops
+        (`fcgf6d.detection_free`)."""
+        assert scene.proposals is not None
+        unknown = [e.id for e in entries if e.id not in scene.proposals]
+        if unknown:
+            raise ValueError(f"the scene was prepared with proposals for other objects; objects {unknown} have none")
+        timings = dict.fromkeys(("registration", "refine", "proposal_crops"), 0.0)
+        searches = {e.id: ObjectSearch(self.bundle, self.cfg, self.confidence_model, e, self._cloud_features, refine, timings) for e in entries}
+        candidates = search_proposals(
+            self.bundle, searches, self._cloud_features, scene, scene_feats, max_instances, self.cfg.proposal_stop_confidence, self.cfg.seed, timings,
+        )
+        poses: list[PoseResult] = []
+        not_found: list[int] = []
+        for entry in entries:
+            chosen = choose_instances(entry, candidates[entry.id], max_instances, min_confidence, self.instance_threshold)
+            poses.extend(chosen)
+            if not chosen:
+                not_found.append(entry.id)
+        if not refine:
+            timings.pop("refine")
+        return poses, not_found, {"proposals": scene.timings_ms.get("proposals", 0.0), **timings}
 
     def _search_regions(
         self, scene: PreparedScene, scene_feats: SceneFeatures, entry: ObjectEntry, boxes: list[tuple[float, float, float, float]] | None

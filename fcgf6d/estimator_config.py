@@ -7,6 +7,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from fcgf6d.proposals import ProposalConfig
+
 __all__ = ["EstimatorConfig", "parse_estimator_settings"]
 
 
@@ -54,6 +56,14 @@ class EstimatorConfig(BaseModel):
     fallback_depth_bands: list[tuple[Annotated[float, Field(ge=0, le=1)], Annotated[float, Field(ge=0, le=1)]]] = [(0.5, 1.0)]
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
+    # Requests without detections, on checkpoints trained on crops: each object is searched in
+    # crops around its geometric proposals (`fcgf6d.proposals`), best-ranked first; an object's
+    # later proposals go through the network only while its best pose so far scores below
+    # `proposal_stop_confidence`. False: the whole-scene sample, as before (docs/detection_free.md).
+    proposals: bool = True
+    proposals_per_object: int = Field(3, ge=1, le=16)
+    proposal_stop_confidence: float = Field(0.8, ge=0, le=1)
+    proposal: ProposalConfig = ProposalConfig()
     seed: int = 0
 
     @model_validator(mode="after")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -32,10 +32,15 @@ class Frame:
 
 @dataclass(frozen=True)
 class Detection:
-    """A detection prior: scene points outside bbox (x, y, w, h in pixels) are not used."""
+    """A detection prior: scene points outside bbox (x, y, w, h in pixels) are not used.
+
+    centre_mm: (3,) where to centre the object's crop (a detection-free proposal knows it);
+    None: the median of the box's points.
+    """
 
     object_id: int
     bbox: tuple[float, float, float, float]
+    centre_mm: np.ndarray | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True)
@@ -62,7 +67,11 @@ class PreparedScene:
     full_cloud_mm: (P, 3) float32 every depth pixel back-projected, made on first use by ICP.
     has_whole: False when only the crops were prepared (M = 0): every requested object had one.
     crop_source: (points_mm, colors, pixels) of the full-resolution cloud the crops were cut
-        from, kept when the estimator cuts more crops (`EstimatorConfig.recentre`, `fallback`).
+        from, kept when the estimator cuts more crops (`EstimatorConfig.recentre`, `fallback`,
+        proposals).
+    proposals: a request without detections: {object id: its `fcgf6d.proposals.Proposal`s, best
+        first}; `crops` holds each object's first-ranked one. None: the request had detections
+        (or the checkpoint does not use crops).
     """
 
     points_mm: np.ndarray
@@ -76,6 +85,7 @@ class PreparedScene:
     full_cloud_mm: np.ndarray | None = None
     has_whole: bool = True
     crop_source: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    proposals: dict[int, list[Any]] | None = None
 
     @property
     def network_points(self) -> int:

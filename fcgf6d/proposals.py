@@ -1,0 +1,231 @@
+"""Detection-free object proposals: where in a whole frame each catalogue object may be.
+
+The served networks were trained on crops around an object (`preprocess.crop_factor`); their
+features do not carry over to the whole frame (`docs/detection_free.md`). So a request without
+boxes localises first, cheaply and without a network, then searches crops as for a box:
+
+1. the frame's points are voxelised coarsely (`ProposalConfig.voxel_mm`, mean position and colour);
+2. large planes (table, floor, walls) are removed by RANSAC;
+3. what is left is split into connected clusters and covered with candidate centres (farthest
+   points, `centre_spacing_mm` apart);
+4. each object scores each candidate by the colour evidence of the points in a ball of half its
+   diameter: the sum over those points of the clipped log-ratio between the object's chromaticity
+   histogram and the frame's (colour and extent in one number: more points that look like the
+   object score higher; chromaticity ignores the light's brightness);
+5. per object, the best candidates at least half a diameter apart become `Detection`s with a
+   centre (behind the seen surface by a quarter diameter, where training centred its crops) and
+   the pixel box of the object's sphere there.
+
+Numpy and scipy only: no Open3D, no training.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.ndimage import gaussian_filter
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from fcgf6d.frames import Detection
+from fcgf6d.geometry import voxelize
+
+__all__ = ["ProposalConfig", "chroma_histogram", "object_proposals", "remove_planes", "sphere_box"]
+
+
+class ProposalConfig(BaseModel):
+    """Knobs of the geometric proposals (`EstimatorConfig.proposal`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    voxel_mm: float = Field(8.0, gt=0, description="coarse voxel of the proposal cloud")
+    plane_distance_mm: float = Field(8.0, gt=0, description="RANSAC inlier distance of a support plane")
+    plane_min_share: float = Field(0.08, gt=0, le=1, description="a plane must hold this share of the points")
+    max_planes: int = Field(3, ge=0, le=8)
+    plane_iterations: int = Field(300, ge=10)
+    cluster_link_mm: float = Field(14.0, gt=0, description="points closer than this join one cluster")
+    min_cluster_points: int = Field(20, ge=1)
+    centre_spacing_mm: float = Field(35.0, gt=0, description="candidate centres per cluster, this far apart")
+    chroma_bins: int = Field(16, ge=4, le=64)
+    llr_clip: float = Field(3.0, gt=0, description="|log-ratio| of one point's colour is clipped to this")
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """One object's candidate: its crop centre (3,) mm, the pixel box of its sphere, and its score."""
+
+    centre_mm: np.ndarray
+    bbox: tuple[float, float, float, float]
+    score: float
+
+
+def chroma_histogram(colors: np.ndarray, bins: int, smooth: float = 1.0) -> np.ndarray:
+    """(bins, bins) float64 density of the chromaticity (r, g) / (r + g + b) of colors (N, 3) in
+    [0, 1], Gaussian-smoothed by `smooth` bins, floored so that no colour has zero density."""
+    colors = np.asarray(colors, np.float64)
+    if colors.ndim != 2 or colors.shape[1] != 3:
+        raise ValueError(f"colors must be (N, 3), got {colors.shape}")
+    total = colors.sum(1) + 1e-6
+    rg = np.clip(colors[:, :2] / total[:, None], 0.0, 1.0 - 1e-9)
+    hist, _, _ = np.histogram2d(rg[:, 0], rg[:, 1], bins=bins, range=[[0, 1], [0, 1]])
+    hist = gaussian_filter(hist, smooth) + 1e-3 * max(hist.sum(), 1.0) / bins**2
+    return hist / hist.sum()
+
+
+def _chroma_bins(colors: np.ndarray, bins: int) -> np.ndarray:
+    """(N, 2) int bin indices of the chromaticities of colors (N, 3)."""
+    total = colors.sum(1) + 1e-6
+    rg = np.clip(colors[:, :2] / total[:, None], 0.0, 1.0 - 1e-9)
+    return (rg * bins).astype(np.int64)
+
+
+def remove_planes(points_mm: np.ndarray, cfg: ProposalConfig, rng: np.random.Generator) -> np.ndarray:
+    """(N,) bool: the points of `points_mm` (N, 3) that lie on none of the large planes found.
+
+    Greedy RANSAC: the plane with most inliers within `plane_distance_mm` is removed while it
+    holds at least `plane_min_share` of all points, up to `max_planes` planes.
+    """
+    keep = np.ones(len(points_mm), bool)
+    total = len(points_mm)
+    for _ in range(cfg.max_planes):
+        rest = np.flatnonzero(keep)
+        if len(rest) < max(3, cfg.plane_min_share * total):
+            break
+        pts = points_mm[rest].astype(np.float64)
+        triples = pts[rng.integers(0, len(pts), size=(cfg.plane_iterations, 3))]
+        normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+        norm = np.linalg.norm(normals, axis=1)
+        ok = norm > 1e-6
+        normals, triples = normals[ok] / norm[ok, None], triples[ok]
+        if not len(normals):
+            break
+        offsets = -(normals * triples[:, 0]).sum(1)
+        # Score the hypotheses on a subsample: counts are all that is compared.
+        probe = pts[rng.choice(len(pts), size=min(len(pts), 4000), replace=False)]
+        counts = (np.abs(probe @ normals.T + offsets) < cfg.plane_distance_mm).sum(0)
+        best = int(np.argmax(counts))
+        on_plane = np.abs(pts @ normals[best] + offsets[best]) < cfg.plane_distance_mm
+        if on_plane.sum() < cfg.plane_min_share * total:
+            break
+        keep[rest[on_plane]] = False
+    return keep
+
+
+def _clusters(points_mm: np.ndarray, link_mm: float) -> np.ndarray:
+    """(N,) int cluster label of each point: connected components of the `link_mm` graph."""
+    pairs = cKDTree(points_mm).query_pairs(link_mm, output_type="ndarray")
+    n = len(points_mm)
+    graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def _farthest_points(points_mm: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """Indices of farthest-point samples of points_mm (N, 3), until every point is within
+    `spacing_mm` of one; the first is the point nearest the mean."""
+    chosen = [int(np.argmin(((points_mm - points_mm.mean(0)) ** 2).sum(1)))]
+    dist = np.linalg.norm(points_mm - points_mm[chosen[0]], axis=1)
+    while dist.max() > spacing_mm:
+        nxt = int(np.argmax(dist))
+        chosen.append(nxt)
+        dist = np.minimum(dist, np.linalg.norm(points_mm - points_mm[nxt], axis=1))
+    return np.asarray(chosen, np.int64)
+
+
+def sphere_box(centre_mm: np.ndarray, radius_mm: float, K: np.ndarray, size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """(x, y, w, h) pixels: the image box of a sphere (its centre's projection +- its angular
+    radius), clipped to an image of `size` (height, width)."""
+    z = max(float(centre_mm[2]), radius_mm + 1.0)
+    u = K[0, 0] * centre_mm[0] / z + K[0, 2]
+    v = K[1, 1] * centre_mm[1] / z + K[1, 2]
+    ru, rv = K[0, 0] * radius_mm / z, K[1, 1] * radius_mm / z
+    h, w = size
+    x0, y0 = max(0.0, u - ru), max(0.0, v - rv)
+    x1, y1 = min(float(w), u + ru), min(float(h), v + rv)
+    return (x0, y0, max(x1 - x0, 1.0), max(y1 - y0, 1.0))
+
+
+def object_proposals(
+    points_mm: np.ndarray,
+    colors: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    objects: Sequence[tuple[int, float, np.ndarray]],
+    per_object: int,
+    cfg: ProposalConfig,
+) -> dict[int, list[Proposal]]:
+    """The `per_object` best candidate regions of each object in one frame, best first.
+
+    Args:
+        points_mm: (N, 3) float32 the frame's back-projected points, mm; colors: (N, 3) in [0, 1].
+        K: (3, 3) intrinsics; image_size: (height, width) pixels.
+        objects: (id, diameter mm, chroma histogram (B, B) from `chroma_histogram`) per object.
+        per_object: candidates kept per object (>= 1).
+    Returns:
+        {object id: proposals, best first}; an object gets fewer (none) when the frame has fewer
+        distinct candidates.
+    """
+    if points_mm.ndim != 2 or points_mm.shape[1] != 3 or colors.shape != points_mm.shape:
+        raise ValueError(f"points_mm and colors must be (N, 3), got {points_mm.shape} and {colors.shape}")
+    if per_object < 1:
+        raise ValueError(f"per_object must be >= 1, got {per_object}")
+    empty: dict[int, list[Proposal]] = {obj_id: [] for obj_id, _, _ in objects}
+    if len(points_mm) < cfg.min_cluster_points:
+        return empty
+    rng = np.random.default_rng(cfg.seed)
+    vox = voxelize(points_mm, cfg.voxel_mm, mode="mean")
+    counts = np.bincount(vox.inverse, minlength=len(vox.representative)).astype(np.float64)
+    coarse = np.stack([np.bincount(vox.inverse, points_mm[:, i], len(counts)) for i in range(3)], 1) / counts[:, None]
+    coarse_colors = np.stack([np.bincount(vox.inverse, colors[:, i], len(counts)) for i in range(3)], 1) / counts[:, None]
+    frame_hist = chroma_histogram(coarse_colors, cfg.chroma_bins)
+    keep = remove_planes(coarse, cfg, rng)
+    pts, cols = coarse[keep], coarse_colors[keep]
+    if len(pts) < cfg.min_cluster_points:
+        return empty
+    labels = _clusters(pts, cfg.cluster_link_mm)
+    sizes = np.bincount(labels)
+    centres = [
+        pts[members[_farthest_points(pts[members], cfg.centre_spacing_mm)]]
+        for label in np.flatnonzero(sizes >= cfg.min_cluster_points)
+        for members in [np.flatnonzero(labels == label)]
+    ]
+    if not centres:
+        return empty
+    candidates = np.concatenate(centres)
+    tree = cKDTree(pts)
+    bins = _chroma_bins(cols, cfg.chroma_bins)
+    out: dict[int, list[Proposal]] = {}
+    for obj_id, diameter_mm, obj_hist in objects:
+        llr = np.clip(np.log(obj_hist[bins[:, 0], bins[:, 1]] / frame_hist[bins[:, 0], bins[:, 1]]), -cfg.llr_clip, cfg.llr_clip)
+        radius = 0.5 * diameter_mm
+        balls = tree.query_ball_point(candidates, radius)
+        scores = np.array([llr[b].sum() if b else -np.inf for b in balls])
+        # One mean-shift step towards the points that look like the object.
+        shifted = np.array([
+            (pts[b] * w[:, None]).sum(0) / w.sum() if b and (w := np.maximum(llr[b], 0.0)).sum() > 0 else c
+            for c, b in zip(candidates, balls)
+        ])
+        chosen: list[Proposal] = []
+        surfaces: list[np.ndarray] = []
+        for i in np.argsort(-scores, kind="stable"):
+            if not np.isfinite(scores[i]) or len(chosen) == per_object:
+                break
+            surface = shifted[i]
+            if any(np.linalg.norm(surface - s) < radius for s in surfaces):
+                continue
+            surfaces.append(surface)
+            # The object's centre lies behind its seen surface, about a quarter diameter deep.
+            centre = surface + surface / max(np.linalg.norm(surface), 1e-6) * 0.25 * diameter_mm
+            chosen.append(Proposal(centre, sphere_box(centre, 0.6 * diameter_mm, K, image_size), float(scores[i])))
+        out[obj_id] = chosen
+    return out
+
+
+def proposal_detections(proposals: dict[int, list[Proposal]], rank: int) -> list[Detection]:
+    """The `rank`-th proposal of each object as a `Detection` with its centre (none for objects
+    with fewer proposals)."""
+    return [Detection(obj_id, p[rank].bbox, centre_mm=p[rank].centre_mm) for obj_id, p in sorted(proposals.items()) if len(p) > rank]
