@@ -146,6 +146,7 @@ class PoseEstimator:
             has_whole=has_whole,
             crop_source=crop_source,
             proposals=proposals,
+            rgb=np.asarray(frame.rgb),
         )
         if pre.crop_factor is not None and pre.crop_resolution == "sampled":
             source = (prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)

@@ -72,6 +72,7 @@ class PreparedScene:
     proposals: a request without detections: {object id: its `fcgf6d.proposals.Proposal`s, best
         first}; `crops` holds each object's first-ranked one. None: the request had detections
         (or the checkpoint does not use crops).
+    rgb: (H, W, 3) uint8 the frame's image, for the appearance features.
     """
 
     points_mm: np.ndarray
@@ -86,6 +87,17 @@ class PreparedScene:
     has_whole: bool = True
     crop_source: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     proposals: dict[int, list[Any]] | None = None
+    rgb: np.ndarray | None = None
+    _observation: Any = None
+
+    def observation(self) -> Any:
+        """The frame's `fcgf6d.registration.Observation` (image and depth normals) for the
+        appearance features, made on first use (None without an image)."""
+        if self._observation is None and self.rgb is not None:
+            from fcgf6d.registration import Observation, depth_normals
+
+            self._observation = Observation(self.rgb, depth_normals(self.depth_mm, self.K))
+        return self._observation
 
     @property
     def network_points(self) -> int:

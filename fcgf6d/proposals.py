@@ -6,8 +6,8 @@ boxes localises first, cheaply and without a network, then searches crops as for
 
 1. the frame's points are voxelised coarsely (`ProposalConfig.voxel_mm`, mean position and colour);
 2. large planes (table, floor, walls) are removed by RANSAC;
-3. what is left is split into connected clusters and covered with candidate centres (farthest
-   points, `centre_spacing_mm` apart);
+3. what is left is split into connected clusters and covered with candidate centres (one per
+   cluster and `centre_spacing_mm` grid cell);
 4. each object scores each candidate by the colour evidence of the points in a ball of half its
    diameter: the sum over those points of the clipped log-ratio between the object's chromaticity
    histogram and the frame's (colour and extent in one number: more points that look like the
@@ -43,6 +43,7 @@ class ProposalConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     voxel_mm: float = Field(8.0, gt=0, description="coarse voxel of the proposal cloud")
+    pixel_stride: int = Field(4, ge=1, description="every this many back-projected pixels is voxelised")
     plane_distance_mm: float = Field(8.0, gt=0, description="RANSAC inlier distance of a support plane")
     plane_min_share: float = Field(0.08, gt=0, le=1, description="a plane must hold this share of the points")
     max_planes: int = Field(3, ge=0, le=8)
@@ -50,7 +51,7 @@ class ProposalConfig(BaseModel):
     cluster_link_mm: float = Field(14.0, gt=0, description="points closer than this join one cluster")
     min_cluster_points: int = Field(20, ge=1)
     centre_spacing_mm: float = Field(35.0, gt=0, description="candidate centres per cluster, this far apart")
-    chroma_bins: int = Field(16, ge=4, le=64)
+    chroma_bins: int = Field(32, ge=4, le=64)
     llr_clip: float = Field(3.0, gt=0, description="|log-ratio| of one point's colour is clipped to this")
     seed: int = 0
 
@@ -124,16 +125,16 @@ def _clusters(points_mm: np.ndarray, link_mm: float) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-def _farthest_points(points_mm: np.ndarray, spacing_mm: float) -> np.ndarray:
-    """Indices of farthest-point samples of points_mm (N, 3), until every point is within
-    `spacing_mm` of one; the first is the point nearest the mean."""
-    chosen = [int(np.argmin(((points_mm - points_mm.mean(0)) ** 2).sum(1)))]
-    dist = np.linalg.norm(points_mm - points_mm[chosen[0]], axis=1)
-    while dist.max() > spacing_mm:
-        nxt = int(np.argmax(dist))
-        chosen.append(nxt)
-        dist = np.minimum(dist, np.linalg.norm(points_mm - points_mm[nxt], axis=1))
-    return np.asarray(chosen, np.int64)
+def _cell_centres(points_mm: np.ndarray, labels: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """(C, 3) candidate centres: the mean of each cluster's points in each `spacing_mm` grid cell,
+    snapped to the cluster point nearest that mean (a centre lies on the seen surface)."""
+    keys = np.concatenate([labels[:, None], np.floor(points_mm / spacing_mm).astype(np.int64)], axis=1)
+    _, cell = np.unique(keys, axis=0, return_inverse=True)
+    cell = cell.reshape(-1)
+    counts = np.bincount(cell).astype(np.float64)
+    means = np.stack([np.bincount(cell, points_mm[:, i]) for i in range(3)], 1) / counts[:, None]
+    _, nearest = cKDTree(points_mm).query(means)
+    return points_mm[nearest]
 
 
 def sphere_box(centre_mm: np.ndarray, radius_mm: float, K: np.ndarray, size: tuple[int, int]) -> tuple[float, float, float, float]:
@@ -177,6 +178,8 @@ def object_proposals(
     if len(points_mm) < cfg.min_cluster_points:
         return empty
     rng = np.random.default_rng(cfg.seed)
+    # Every `pixel_stride`-th back-projected pixel is plenty at a coarse voxel (and 4x cheaper).
+    points_mm, colors = points_mm[:: cfg.pixel_stride], colors[:: cfg.pixel_stride]
     vox = voxelize(points_mm, cfg.voxel_mm, mode="mean")
     counts = np.bincount(vox.inverse, minlength=len(vox.representative)).astype(np.float64)
     coarse = np.stack([np.bincount(vox.inverse, points_mm[:, i], len(counts)) for i in range(3)], 1) / counts[:, None]
@@ -187,28 +190,30 @@ def object_proposals(
     if len(pts) < cfg.min_cluster_points:
         return empty
     labels = _clusters(pts, cfg.cluster_link_mm)
-    sizes = np.bincount(labels)
-    centres = [
-        pts[members[_farthest_points(pts[members], cfg.centre_spacing_mm)]]
-        for label in np.flatnonzero(sizes >= cfg.min_cluster_points)
-        for members in [np.flatnonzero(labels == label)]
-    ]
-    if not centres:
+    big = np.bincount(labels)[labels] >= cfg.min_cluster_points
+    pts, cols, labels = pts[big], cols[big], labels[big]
+    if not len(pts):
         return empty
-    candidates = np.concatenate(centres)
-    tree = cKDTree(pts)
+    candidates = _cell_centres(pts, labels, cfg.centre_spacing_mm)
     bins = _chroma_bins(cols, cfg.chroma_bins)
+    # Candidate-to-point distances once, up to the largest ball; each object keeps its own radius.
+    max_radius = 0.5 * max(d for _, d, _ in objects)
+    near = cKDTree(candidates).sparse_distance_matrix(cKDTree(pts), max_radius, output_type="coo_matrix")
+    pair_cand, pair_point, pair_dist = near.row, near.col, near.data
+    n = len(candidates)
     out: dict[int, list[Proposal]] = {}
     for obj_id, diameter_mm, obj_hist in objects:
         llr = np.clip(np.log(obj_hist[bins[:, 0], bins[:, 1]] / frame_hist[bins[:, 0], bins[:, 1]]), -cfg.llr_clip, cfg.llr_clip)
         radius = 0.5 * diameter_mm
-        balls = tree.query_ball_point(candidates, radius)
-        scores = np.array([llr[b].sum() if b else -np.inf for b in balls])
+        inside = pair_dist <= radius
+        cand, point = pair_cand[inside], pair_point[inside]
+        scores = np.bincount(cand, llr[point], minlength=n)
+        scores[np.bincount(cand, minlength=n) == 0] = -np.inf
         # One mean-shift step towards the points that look like the object.
-        shifted = np.array([
-            (pts[b] * w[:, None]).sum(0) / w.sum() if b and (w := np.maximum(llr[b], 0.0)).sum() > 0 else c
-            for c, b in zip(candidates, balls)
-        ])
+        weight = np.maximum(llr[point], 0.0)
+        total = np.bincount(cand, weight, minlength=n)
+        moved = np.stack([np.bincount(cand, weight * pts[point, i], minlength=n) for i in range(3)], 1)
+        shifted = np.where(total[:, None] > 0, moved / np.maximum(total, 1e-12)[:, None], candidates)
         chosen: list[Proposal] = []
         surfaces: list[np.ndarray] = []
         for i in np.argsort(-scores, kind="stable"):

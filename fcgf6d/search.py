@@ -50,6 +50,7 @@ class ObjectSearch:
         self.cloud_features, self.refine, self.timings = cloud_features, refine, timings
         self.obj_points = entry.points_mm.cpu().numpy().astype(np.float64)
         self.obj_normals = entry.normals.cpu().numpy().astype(np.float64)
+        self.obj_colors = entry.colors.cpu().numpy().astype(np.float64)
         self.spacing_mm = point_spacing_mm(self.obj_points)  # once per object, not once per scored pose
         lo, hi = self.obj_points.min(0), self.obj_points.max(0)
         self.box_centre_mm = 0.5 * (lo + hi)  # where training centred its crops, in model coordinates
@@ -138,6 +139,7 @@ class ObjectSearch:
         features = confidence_features(
             reg, self.obj_points, self.obj_normals, R, t, scene.depth_mm, scene.K,
             tol_mm=self.tol_mm, n_pairs=n_pairs, spacing_mm=self.spacing_mm,
+            colors=self.obj_colors, observation=scene.observation(),
         )
         return float(self.confidence_model(features)), R, t, features, reg.inlier_count
 

@@ -10,8 +10,11 @@ the full scene; ``visible_surface_agreement``, ``pose_evidence``, ``confidence_f
 
 from .config import Registration, RegistrationConfig, failed_registration
 from .confidence import ConfidenceModel, roc_auc
+from .appearance import depth_normals
 from .evidence import (
     FEATURE_NAMES,
+    GEOMETRIC_FEATURE_NAMES,
+    Observation,
     PoseEvidence,
     confidence_features,
     features_from_evidence,
@@ -25,7 +28,10 @@ from .register import refit_batch, refit_on_inliers, register, register_hypothes
 
 __all__ = [
     "FEATURE_NAMES",
+    "GEOMETRIC_FEATURE_NAMES",
     "ConfidenceModel",
+    "Observation",
+    "depth_normals",
     "IcpResult",
     "PoseEvidence",
     "Registration",

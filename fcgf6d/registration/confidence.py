@@ -8,7 +8,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, model_validator
 from scipy.special import expit, log_expit
 
-from .evidence import FEATURE_NAMES
+from .evidence import FEATURE_NAMES, GEOMETRIC_FEATURE_NAMES
 
 __all__ = ["ConfidenceModel", "roc_auc"]
 
@@ -32,7 +32,19 @@ class ConfidenceModel(BaseModel):
             raise ValueError(
                 f"{len(self.weights)} weights for {len(self.feature_names)} features {self.feature_names}"
             )
+        unknown = [n for n in self.feature_names if n not in FEATURE_NAMES]
+        if unknown:
+            raise ValueError(f"unknown confidence features {unknown}; known: {FEATURE_NAMES}")
         return self
+
+    def _columns(self, x: np.ndarray) -> np.ndarray:
+        """This model's columns of feature rows x (n, len(FEATURE_NAMES)) in FEATURE_NAMES order,
+        or x itself when it already has exactly this model's columns (n, len(weights))."""
+        if x.ndim == 2 and x.shape[1] == len(FEATURE_NAMES):
+            return x[:, [FEATURE_NAMES.index(n) for n in self.feature_names]]
+        if x.ndim == 2 and x.shape[1] == len(self.weights):
+            return x
+        raise ValueError(f"features must be (n, {len(FEATURE_NAMES)}) or (n, {len(self.weights)}), got {x.shape}")
 
     @classmethod
     def default(cls) -> ConfidenceModel:
@@ -51,20 +63,19 @@ class ConfidenceModel(BaseModel):
             "free_space_violation": -8.0,
             "log_visible_points": 0.5,
         }
-        return cls(feature_names=FEATURE_NAMES, weights=tuple(weights[n] for n in FEATURE_NAMES), bias=-8.5)
+        return cls(feature_names=GEOMETRIC_FEATURE_NAMES, weights=tuple(weights[n] for n in GEOMETRIC_FEATURE_NAMES), bias=-8.5)
 
     def predict(self, features: np.ndarray) -> np.ndarray:
-        """Probabilities (n,) for feature rows (n, d)."""
-        x = np.asarray(features, dtype=np.float64)
-        if x.ndim != 2 or x.shape[1] != len(self.weights):
-            raise ValueError(f"features must be (n, {len(self.weights)}), got {x.shape}")
+        """Probabilities (n,) for feature rows (n, len(FEATURE_NAMES)) (or (n, d) in this model's
+        own `feature_names` order)."""
+        x = self._columns(np.asarray(features, dtype=np.float64))
         return expit(x @ np.asarray(self.weights) + self.bias)
 
     def __call__(self, features: np.ndarray | Sequence[float]) -> float:
-        """Probability in [0, 1] for one feature vector (d,)."""
+        """Probability in [0, 1] for one feature vector (len(FEATURE_NAMES),) (or (d,))."""
         x = np.asarray(features, dtype=np.float64)
-        if x.shape != (len(self.weights),):
-            raise ValueError(f"features must be ({len(self.weights)},), got {x.shape}")
+        if x.ndim != 1:
+            raise ValueError(f"features must be one vector, got {x.shape}")
         return float(self.predict(x[None])[0])
 
     @classmethod
@@ -79,7 +90,7 @@ class ConfidenceModel(BaseModel):
         """Newton's method on the mean log-loss + ``l2 / 2 * |w|^2`` (bias not penalised).
 
         Args:
-            features: (n, d) feature rows.
+            features: (n, d) feature rows in `feature_names` order, or (n, len(FEATURE_NAMES)) full rows.
             labels: (n,) 0/1 (pose correct or not); both classes must occur.
             l2: regularisation strength on standardised features (> 0 keeps separable data finite).
             feature_names: d names, stored with the model.
@@ -87,6 +98,8 @@ class ConfidenceModel(BaseModel):
         """
         x = np.asarray(features, dtype=np.float64)
         y = np.asarray(labels, dtype=np.float64).reshape(-1)
+        if x.ndim == 2 and x.shape[1] == len(FEATURE_NAMES) != len(feature_names):
+            x = x[:, [FEATURE_NAMES.index(n) for n in feature_names]]
         if x.ndim != 2 or x.shape[0] != y.shape[0]:
             raise ValueError(f"features must be (n, d) with n = len(labels) = {y.shape[0]}, got {x.shape}")
         if len(feature_names) != x.shape[1]:

@@ -12,6 +12,8 @@ vector (``FEATURE_NAMES``):
 | ``free_space_violation`` | share of the visible model points clearly in front of the measured
 surface, where the camera sees through them | ~0 |
 | ``log_visible_points`` | log(1 + visible model points with a measured depth) | high enough to trust the two shares |
+| ``colour_agreement`` | share of the depth-agreeing points whose image chromaticity matches the model's | high |
+| ``normal_agreement`` | mean abs cosine between model and depth-map normals at those points | high |
 
 Occlusion by other objects lowers ``surface_agreement`` but not ``free_space_violation``: a
 model point behind the measured surface may be hidden, one in front of it cannot be there.
@@ -25,11 +27,14 @@ import numpy as np
 from scipy.ndimage import minimum_filter
 from scipy.spatial import cKDTree
 
+from .appearance import appearance_agreement
 from .config import Registration
 from .icp import facing_camera
 
 __all__ = [
     "FEATURE_NAMES",
+    "GEOMETRIC_FEATURE_NAMES",
+    "Observation",
     "PoseEvidence",
     "confidence_features",
     "features_from_evidence",
@@ -45,7 +50,11 @@ FEATURE_NAMES: tuple[str, ...] = (
     "surface_agreement",
     "free_space_violation",
     "log_visible_points",
+    "colour_agreement",
+    "normal_agreement",
 )
+# The features of checkpoints calibrated before the appearance cues (lmo@1-12).
+GEOMETRIC_FEATURE_NAMES: tuple[str, ...] = FEATURE_NAMES[:6]
 
 
 def point_spacing_mm(points: np.ndarray) -> float:
@@ -112,6 +121,23 @@ def visible_surface_agreement(
         raise ValueError(f"tol_mm must be positive, got {tol_mm}")
     R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3)
 
+    visible = _visible_projection(points, normals, R, t, depth, K, tol_mm, spacing_mm)
+    if visible is None:
+        return 0.0, 0.0, 0
+    _, _, _, z, measured = visible
+    agree = np.abs(z - measured) <= tol_mm
+    violation = z < measured - tol_mm
+    return float(agree.mean()), float(violation.mean()), len(z)
+
+
+def _visible_projection(
+    points: np.ndarray, normals: np.ndarray | None, R: np.ndarray, t: np.ndarray, depth: np.ndarray, K: np.ndarray,
+    tol_mm: float, spacing_mm: float | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The visible model points (see `visible_surface_agreement`): their indices (V,) into
+    `points`, pixel rows and cols (V,), model depths z (V,) and measured depths (V,), mm; None
+    when none is visible."""
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3)
     cam = points @ R.T + t
     keep = cam[:, 2] > 1e-6
     if normals is not None:
@@ -119,17 +145,18 @@ def visible_surface_agreement(
         if normals.shape != points.shape:
             raise ValueError(f"normals must be {points.shape} like points_mm, got {normals.shape}")
         keep &= facing_camera(cam, normals @ R.T)
-    cam = cam[keep]
+    index = np.flatnonzero(keep)
+    cam = cam[index]
     if len(cam) == 0:
-        return 0.0, 0.0, 0
+        return None
     z = cam[:, 2]
     col = np.rint(K[0, 0] * cam[:, 0] / z + K[0, 1] * cam[:, 1] / z + K[0, 2]).astype(np.int64)
     row = np.rint(K[1, 1] * cam[:, 1] / z + K[1, 2]).astype(np.int64)
     h, w = depth.shape
     inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    col, row, z = col[inside], row[inside], z[inside]
+    index, col, row, z = index[inside], col[inside], row[inside], z[inside]
     if len(z) == 0:
-        return 0.0, 0.0, 0
+        return None
 
     # Self-occlusion: a model z-buffer over the projection's bounding box, each point splatted
     # over the pixels of its share of the surface (median neighbour spacing at median depth).
@@ -141,13 +168,9 @@ def visible_surface_agreement(
     unhidden = z <= zbuf[row - r0, col - c0] + tol_mm
     measured = depth[row, col].astype(np.float64)
     visible = unhidden & (measured > 0)
-    n_visible = int(visible.sum())
-    if n_visible == 0:
-        return 0.0, 0.0, 0
-    z, measured = z[visible], measured[visible]
-    agree = np.abs(z - measured) <= tol_mm
-    violation = z < measured - tol_mm
-    return float(agree.mean()), float(violation.mean()), n_visible
+    if not visible.any():
+        return None
+    return index[visible], row[visible], col[visible], z[visible], measured[visible]
 
 
 @dataclass(frozen=True)
@@ -160,6 +183,17 @@ class PoseEvidence:
     agree_ratio: float
     violation_ratio: float
     n_visible: int
+    colour_agreement: float = 0.0
+    normal_agreement: float = 0.0
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a frame offers every pose's appearance check, computed once per frame:
+    rgb (H, W, 3) uint8 and the depth map's normals (H, W, 3) float32 (`depth_normals`)."""
+
+    rgb: np.ndarray
+    normal_map: np.ndarray
 
 
 def pose_evidence(
@@ -172,8 +206,11 @@ def pose_evidence(
     K: np.ndarray,
     tol_mm: float,
     spacing_mm: float | None = None,
+    colors: np.ndarray | None = None,
+    observation: Observation | None = None,
 ) -> PoseEvidence:
-    """Registration statistics plus the visible-surface agreement of the final pose.
+    """Registration statistics plus the visible-surface agreement of the final pose, and with
+    `colors` and `observation` its appearance agreement (`fcgf6d.registration.appearance`).
 
     Args:
         registration: the RANSAC result (inlier statistics).
@@ -181,15 +218,31 @@ def pose_evidence(
         R, t: final pose (after ICP, if any).
         depth_mm: (H, W) measured depth, mm; K: (3, 3) intrinsics; tol_mm: depth tolerance.
         spacing_mm: the model points' `point_spacing_mm`, if known.
+        colors: (N, 3) model colours in [0, 1]; observation: the frame's image and normals.
     """
-    agree, violation, n_visible = visible_surface_agreement(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
+    points = np.asarray(points_mm, dtype=np.float64)
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3)
+    visible = _visible_projection(points, normals, R, t, np.asarray(depth_mm), np.asarray(K, np.float64), tol_mm, spacing_mm)
+    agree_ratio = violation_ratio = colour = normal = 0.0
+    n_visible = 0
+    if visible is not None:
+        index, rows, cols, z, measured = visible
+        agree = np.abs(z - measured) <= tol_mm
+        agree_ratio, violation_ratio, n_visible = float(agree.mean()), float((z < measured - tol_mm).mean()), len(z)
+        if colors is not None and observation is not None:
+            on = index[agree]
+            normals_cam = None if normals is None else np.asarray(normals, np.float64)[on] @ R.T
+            looks = appearance_agreement(np.asarray(colors)[on], normals_cam, rows[agree], cols[agree], observation.rgb, observation.normal_map)
+            colour, normal = looks.colour_agreement, looks.normal_agreement
     return PoseEvidence(
         inlier_count=registration.inlier_count,
         inlier_ratio=registration.inlier_ratio,
         rmse_mm=registration.rmse_mm,
-        agree_ratio=agree,
-        violation_ratio=violation,
+        agree_ratio=agree_ratio,
+        violation_ratio=violation_ratio,
         n_visible=n_visible,
+        colour_agreement=colour,
+        normal_agreement=normal,
     )
 
 
@@ -205,6 +258,8 @@ def features_from_evidence(evidence: PoseEvidence, inlier_distance_mm: float) ->
             evidence.agree_ratio,
             evidence.violation_ratio,
             np.log1p(evidence.n_visible),
+            evidence.colour_agreement,
+            evidence.normal_agreement,
         ],
         dtype=np.float64,
     )
@@ -221,8 +276,10 @@ def confidence_features(
     tol_mm: float,
     n_pairs: int | None = None,
     spacing_mm: float | None = None,
+    colors: np.ndarray | None = None,
+    observation: Observation | None = None,
 ) -> np.ndarray:
-    """``FEATURE_NAMES``-ordered float64 vector (6,) of one pose: ``pose_evidence`` + features.
+    """``FEATURE_NAMES``-ordered float64 vector (8,) of one pose: ``pose_evidence`` + features.
 
     Args:
         registration: the RANSAC result.
@@ -234,8 +291,9 @@ def confidence_features(
         n_pairs: correspondences the registration was given, when the inlier ratio should be
             taken over another count than ``register`` saw (e.g. pairs filtered before it).
         spacing_mm: the model points' `point_spacing_mm`, if known (saves a KD-tree per pose).
+        colors, observation: for the appearance features (0 without them).
     """
-    evidence = pose_evidence(registration, points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
+    evidence = pose_evidence(registration, points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm, colors, observation)
     if n_pairs is not None:
         if n_pairs < registration.inlier_count:
             raise ValueError(f"n_pairs={n_pairs} is below the inlier count {registration.inlier_count}")

@@ -1,0 +1,235 @@
+"""Calibrate the pose confidence on the negatives a client produces, and report it.
+
+    python -m training.calibrate --model lmo@production --split data/lmo_calib \\
+        [--eval-split data/lmo_heldout_test] [--real-negatives data/real_ycbv/test] [--json PATH]
+
+A confidence is a promise: a pose at or above the threshold is right (ADD(S) < 0.1 d). It is
+fitted (`ConfidenceModel.fit`) on the poses the served estimator returns for the requests a
+client makes, each labelled right or wrong against the ground truth (`SAMPLE_KINDS`):
+
+| kind | request | label |
+|---|---|---|
+| `true_box` | each visible instance with its visible box | ADD(S) < 0.1 d |
+| `jittered_box` | that box shifted and rescaled (a sloppy detector) | ADD(S) < 0.1 d |
+| `confused_box` | an object given another object's box (a detector's confusion) | wrong, unless the object is in the box too |
+| `clutter_box` | an object given a box on the background | wrong |
+| `no_box` | every catalogue object, no detections (the detection-free path) | right when within 0.1 d of an instance; absent objects wrong |
+
+The report gives the fit's ROC AUC and recall at the threshold, the same on a held-out split,
+and on real frames without any catalogue object (`--real-negatives`, BOP layout without masks:
+`data/real_ycbv/test`) how many answers reach the threshold with each object given every
+visible box, and with no boxes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from fcgf6d.bundle import ModelBundle, load_bundle_from_store
+from fcgf6d.estimator import Detection, Frame, PoseEstimator
+from fcgf6d.metrics import add_or_adds
+from fcgf6d.registration import FEATURE_NAMES, ConfidenceModel, roc_auc
+from model_store import ModelStore, default_root
+
+__all__ = ["SAMPLE_KINDS", "Sample", "calibrate", "collect_samples", "main", "real_negative_report", "score_samples"]
+
+SAMPLE_KINDS = ("true_box", "jittered_box", "confused_box", "clutter_box", "no_box")
+THRESHOLD = 0.5  # the fitted probability of a right pose at which the service says "confident"
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One returned pose: its confidence features (FEATURE_NAMES order), right or wrong, and its kind."""
+
+    features: tuple[float, ...]
+    right: bool
+    kind: str
+
+
+def _is_right(bundle: ModelBundle, obj_id: int, R: np.ndarray, t: np.ndarray, truths: Iterable[Any]) -> bool:
+    """ADD(S) < 0.1 d against any ground-truth instance of the object."""
+    entry = bundle.objects[obj_id]
+    points = entry.points_mm.cpu().numpy().astype(np.float64)
+    return any(
+        add_or_adds(points, np.asarray(i.R, np.float64), np.asarray(i.t, np.float64).reshape(3), R, t, entry.symmetric) < 0.1 * entry.diameter_mm
+        for i in truths if i.obj_id == obj_id
+    )
+
+
+def _box(inst: Any) -> tuple[float, float, float, float] | None:
+    from training.evaluate import gt_box
+
+    return gt_box(inst.mask_visib) if inst.mask_visib is not None else None
+
+
+def _frame_boxes(sample: Any, bundle: ModelBundle, rng: np.random.Generator, min_visib: float) -> list[tuple[str, Detection]]:
+    """The boxed requests of one frame, as (kind, detection)."""
+    h, w = sample.depth_mm.shape
+    visible = [(i, b) for i in sample.instances if i.obj_id in bundle.objects and i.visib_fract >= min_visib and (b := _box(i))]
+    present = {i.obj_id for i, _ in visible}
+    requests: list[tuple[str, Detection]] = []
+    for inst, (x, y, bw, bh) in visible:
+        requests.append(("true_box", Detection(inst.obj_id, (x, y, bw, bh))))
+        scale = rng.uniform(0.7, 1.4)
+        dx, dy = rng.uniform(-0.4, 0.4, 2) * (bw, bh)
+        nw, nh = bw * scale, bh * scale
+        nx, ny = np.clip(x + dx + (bw - nw) / 2, 0, w - 2), np.clip(y + dy + (bh - nh) / 2, 0, h - 2)
+        requests.append(("jittered_box", Detection(inst.obj_id, (float(nx), float(ny), float(min(nw, w - nx)), float(min(nh, h - ny))))))
+        others = sorted(set(bundle.objects) - {inst.obj_id})
+        requests.append(("confused_box", Detection(int(rng.choice(others)), (x, y, bw, bh))))
+    # A box on the background: the size of a random visible box, placed where no instance is.
+    occupied = np.zeros((h, w), bool)
+    for inst, _ in visible:
+        occupied |= inst.mask_visib
+    for _ in range(2 if visible else 0):
+        _, (_, _, bw, bh) = visible[int(rng.integers(len(visible)))]
+        x, y = rng.uniform(0, w - bw), rng.uniform(0, h - bh)
+        if occupied[int(y):int(y + bh), int(x):int(x + bw)].mean() < 0.1:
+            obj = int(rng.choice(sorted(set(bundle.objects) - present) or sorted(bundle.objects)))
+            requests.append(("clutter_box", Detection(obj, (float(x), float(y), float(bw), float(bh)))))
+    return requests
+
+
+def collect_samples(
+    estimator: PoseEstimator, split: str | Path, seed: int, max_frames: int | None = None, min_visib: float = 0.1,
+    kinds: Iterable[str] = SAMPLE_KINDS,
+) -> list[Sample]:
+    """The poses the estimator returns on a BOP split for each request kind, labelled."""
+    from training.bop import BopSplit
+
+    kinds = set(kinds)
+    bundle = estimator.bundle
+    reader = BopSplit(split)
+    rng = np.random.default_rng(seed)
+    samples: list[Sample] = []
+    for index in range(min(len(reader), max_frames or len(reader))):
+        sample = reader[index]
+        frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
+        requests = [(k, d) for k, d in _frame_boxes(sample, bundle, rng, min_visib) if k in kinds]
+        if requests:
+            dets = [d for _, d in requests]
+            scene = estimator.prepare(frame, dets, objects=sorted({d.object_id for d in dets}))
+            feats = estimator.scene_features([scene])[0]
+            for kind, det in requests:
+                poses, _, _ = estimator.solve(scene, feats, objects=[det.object_id], detections=[det])
+                samples += [Sample(p.evidence, _is_right(bundle, p.object_id, p.R, p.t, sample.instances), kind) for p in poses]
+        if "no_box" in kinds:
+            result = estimator.estimate(frame)
+            samples += [Sample(p.evidence, _is_right(bundle, p.object_id, p.R, p.t, sample.instances), "no_box") for p in result.poses]
+    return samples
+
+
+def score_samples(model: ConfidenceModel, samples: list[Sample], threshold: float = THRESHOLD) -> dict[str, Any]:
+    """ROC AUC, recall of right poses and false-positive rate at the threshold, overall and per kind."""
+    x = np.array([s.features for s in samples], np.float64)
+    y = np.array([s.right for s in samples], bool)
+    p = model.predict(x)
+    out: dict[str, Any] = {"samples": len(samples), "right": int(y.sum())}
+    if 0 < y.sum() < len(y):
+        out["roc_auc"] = float(roc_auc(p, y))
+    out["recall"] = float((p[y] >= threshold).mean()) if y.any() else None
+    out["false_positive_rate"] = float((p[~y] >= threshold).mean()) if (~y).any() else None
+    out["per_kind"] = {
+        kind: {"samples": int(m.sum()), "right": int(y[m].sum()), "confident_wrong": int(((p >= threshold) & ~y & m).sum()),
+               "confident_right": int(((p >= threshold) & y & m).sum())}
+        for kind in SAMPLE_KINDS if (m := np.array([s.kind == kind for s in samples])).any()
+    }
+    return out
+
+
+def _read_real_frames(split: str | Path) -> list[tuple[Frame, list[tuple[float, float, float, float]]]]:
+    """Frames of a BOP split without masks (rgb/, depth/, scene_camera.json, scene_gt_info.json),
+    each with the visible boxes of its instances at least 30 % visible."""
+    frames = []
+    for scene_dir in sorted(p for p in Path(split).iterdir() if p.is_dir()):
+        cameras = json.loads((scene_dir / "scene_camera.json").read_text())
+        infos = json.loads((scene_dir / "scene_gt_info.json").read_text())
+        for im_id, cam in sorted(cameras.items(), key=lambda kv: int(kv[0])):
+            rgb = cv2.cvtColor(cv2.imread(str(scene_dir / "rgb" / f"{int(im_id):06d}.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            depth = cv2.imread(str(scene_dir / "depth" / f"{int(im_id):06d}.png"), cv2.IMREAD_UNCHANGED)
+            K = np.asarray(cam["cam_K"], np.float64).reshape(3, 3)
+            boxes = [tuple(float(v) for v in i["bbox_visib"]) for i in infos.get(im_id, []) if i.get("visib_fract", 0) >= 0.3]
+            frames.append((Frame(rgb=rgb, depth=depth, K=K, depth_scale=float(cam.get("depth_scale", 1.0))), boxes))
+    return frames
+
+
+def real_negative_report(estimator: PoseEstimator, split: str | Path, threshold: float = THRESHOLD) -> dict[str, Any]:
+    """On real frames that hold no catalogue object: every answer is wrong. Counts the answers
+    at or above the threshold with each object given each visible box (decoys), and with none."""
+    decoys: list[float] = []
+    no_boxes: list[float] = []
+    for frame, boxes in _read_real_frames(split):
+        ids = sorted(estimator.bundle.objects)
+        dets = [Detection(obj, box) for box in boxes for obj in ids]
+        if dets:
+            scene = estimator.prepare(frame, dets, objects=ids)
+            feats = estimator.scene_features([scene])[0]
+            for det in dets:
+                poses, _, _ = estimator.solve(scene, feats, objects=[det.object_id], detections=[det])
+                decoys.append(max((p.confidence for p in poses), default=0.0))
+        result = estimator.estimate(frame)
+        found = {p.object_id: p.confidence for p in result.poses}
+        no_boxes += [found.get(obj, 0.0) for obj in ids]
+
+    def summary(scores: list[float]) -> dict[str, Any]:
+        return {"answers": len(scores), "confident": int(sum(s >= threshold for s in scores)), "max": float(max(scores, default=0.0))}
+
+    return {"split": str(split), "decoy_boxes": summary(decoys), "no_boxes": summary(no_boxes)}
+
+
+def calibrate(
+    bundle: ModelBundle, splits: list[str | Path], seed: int, eval_split: str | Path | None = None,
+    real_negatives: str | Path | None = None, max_frames: int | None = None, feature_names: tuple[str, ...] = FEATURE_NAMES,
+) -> dict[str, Any]:
+    """Fit the confidence on `splits` (never the test split) and report it: the manifest's
+    `confidence` section ({"model", "threshold", "calibration"})."""
+    estimator = PoseEstimator(bundle)
+    fit_samples = [s for i, split in enumerate(splits) for s in collect_samples(estimator, split, seed + i, max_frames)]
+    labels = np.array([s.right for s in fit_samples], bool)
+    if not 0 < labels.sum() < len(labels):
+        raise ValueError(f"the calibration splits gave {int(labels.sum())} right of {len(labels)} poses: both outcomes are needed")
+    model = ConfidenceModel.fit(np.array([s.features for s in fit_samples]), labels.astype(np.float64), feature_names=feature_names)
+    report: dict[str, Any] = {"splits": [str(s) for s in splits], "seed": seed, "fit": score_samples(model, fit_samples)}
+    section: dict[str, Any] = {"model": model.model_dump(mode="json"), "threshold": THRESHOLD, "calibration": report}
+    bundle.manifest["confidence"] = section
+    scored = PoseEstimator(bundle)  # the new confidence in the searches that follow
+    if eval_split is not None:
+        report["held_out"] = {"split": str(eval_split), **score_samples(model, collect_samples(scored, eval_split, seed + 1000, max_frames))}
+    if real_negatives is not None:
+        report["real_negatives"] = real_negative_report(scored, real_negatives)
+    return section
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m training.calibrate", description=__doc__.split("\n")[0])
+    parser.add_argument("--model", default="lmo@production", help="NAME@REF in the model store")
+    parser.add_argument("--store", default=None, help="model store root (default: the bundled store)")
+    parser.add_argument("--split", action="append", required=True, help="calibration BOP split (repeat for several renderers)")
+    parser.add_argument("--eval-split", default=None, help="held-out BOP split to report on")
+    parser.add_argument("--real-negatives", default=None, help="real frames without catalogue objects (BOP layout, no masks)")
+    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--json", default=None, help="write the confidence section here")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model)
+    section = calibrate(bundle, args.split, args.seed, args.eval_split, args.real_negatives, args.max_frames)
+    print(json.dumps(section["calibration"], indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(section, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
