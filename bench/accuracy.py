@@ -1,11 +1,12 @@
 """Accuracy on a held-out BOP split: the learned estimator against the FPFH + RANSAC + ICP baseline.
 
-    python bench/accuracy.py --split data/synth_lmo_test --model lmo@latest [--prior gt] [--json out.json]
+    python bench/accuracy.py --split data/synth_lmo_test --model lmo@latest [--prior none gt] [--json out.json]
         [--estimator '{"hypotheses": 1}'] [--skip-baseline]
 
-Both methods see the same frames, the same sampled scene points (the estimator's own
-preprocessing) and the same model points; the table gives ADD(S)-0.1d, ADD-S AUC, RRE, RTE per
-object and on average, and latency per object.
+Each prior (`none`: no boxes, the detection-free path; `gt`: each instance's true visible box) is
+run for both methods on the same frames and model points: FPFH sees the points inside the box,
+or without one the estimator's whole-frame V_S sample. The tables give ADD(S)-0.1d, ADD-S AUC,
+RRE, RTE per object and on average, and latency per object.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def evaluate_fpfh(bundle, split: str, prior: str, max_frames: int | None, min_vi
     """The FPFH baseline: with a prior on every (hole-filled) depth point inside the box, as
     the estimator's full-resolution crops see it (FPFH down-samples at Q itself); without one on
     the estimator's V_S sampled scene points."""
-    estimator = PoseEstimator(bundle)
+    estimator = PoseEstimator(bundle, EstimatorConfig(proposals=False))  # the whole-frame sample, not proposal crops
     pre = bundle.preprocess
     reader = BopSplit(split)
     records = []
@@ -68,7 +69,7 @@ def main() -> int:
     parser.add_argument("--split", required=True)
     parser.add_argument("--model", default="lmo@latest")
     parser.add_argument("--store", default=None)
-    parser.add_argument("--prior", choices=["none", "gt"], default="none")
+    parser.add_argument("--prior", choices=["none", "gt"], nargs="+", default=["none", "gt"])
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--skip-baseline", action="store_true")
@@ -84,20 +85,21 @@ def main() -> int:
     store = ModelStore(args.store or default_root())
     bundle = load_bundle_from_store(store, args.model, "cpu")
     cfg = EstimatorConfig(**overrides) if overrides else None
-    params = {"model": f"{bundle.name}@{bundle.version}", "split": Path(args.split).name, "prior": args.prior,
-              "threads": args.threads, "estimator": PoseEstimator(bundle, cfg).cfg.model_dump()}
-    reports = {"fcgf6d": evaluate_bundle(bundle, args.split, cfg, prior=args.prior, max_frames=args.max_frames)}
-    if not args.skip_baseline:
-        reports["fpfh_ransac_icp"] = evaluate_fpfh(bundle, args.split, args.prior, args.max_frames)
     records = []
-    for method, report in reports.items():
-        print(f"\n## {method} ({params['model']}, prior={args.prior})\n")
-        print(format_table(report.rows, fmt="markdown"))
-        for row in report.rows:
-            for metric in ("ADD(S)-0.1d", "ADD-S AUC", "ms/object"):
-                value = row.get(metric)
-                if value is not None and np.isfinite(value):
-                    records.append(record("accuracy", {**params, "method": method, "object": row["object"]}, metric, value))
+    for prior in args.prior:
+        params = {"model": f"{bundle.name}@{bundle.version}", "split": Path(args.split).name, "prior": prior,
+                  "threads": args.threads, "estimator": PoseEstimator(bundle, cfg).cfg.model_dump(mode="json")}
+        reports = {"fcgf6d": evaluate_bundle(bundle, args.split, cfg, prior=prior, max_frames=args.max_frames)}
+        if not args.skip_baseline:
+            reports["fpfh_ransac_icp"] = evaluate_fpfh(bundle, args.split, prior, args.max_frames)
+        for method, report in reports.items():
+            print(f"\n## {method} ({params['model']}, prior={prior})\n")
+            print(format_table(report.rows, fmt="markdown"))
+            for row in report.rows:
+                for metric in ("ADD(S)-0.1d", "ADD-S AUC", "ms/object"):
+                    value = row.get(metric)
+                    if value is not None and np.isfinite(value):
+                        records.append(record("accuracy", {**params, "method": method, "object": row["object"]}, metric, value))
     if args.json:
         write_records(args.json, records)
     return 0

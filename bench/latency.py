@@ -1,4 +1,4 @@
-"""Benchmark: per-stage latency of one estimate (decode, preprocess, network, registration, recentre, fallback, total).
+"""Benchmark: per-stage latency of one estimate (decode, preprocess, proposals, network, proposal crops, registration, recentre, fallback, total).
 
 In-process, with the service's own decoding and the real estimator, on rendered frames; for 1,
 4 and 8 objects asked for, at 20,000 and 50,000 scene points (the checkpoint's `scene_points`
@@ -42,7 +42,7 @@ from service.imaging import decode_depth, decode_rgb  # noqa: E402
 from service.loader import load_model  # noqa: E402
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models"
-STAGES = ("decode", "preprocess", "network", "registration", "recentre", "fallback", "total")
+STAGES = ("decode", "preprocess", "proposals", "network", "proposal_crops", "registration", "recentre", "fallback", "total")
 
 
 RenderedFrame = tuple[bytes, bytes, np.ndarray, list[Detection]]
@@ -106,7 +106,11 @@ def time_once(
     _, _, timings = estimator.solve(scene, feats, objects=objects, detections=detections)
     end = time.perf_counter()
     return {
-        "decode": (decoded - start) * 1e3, "preprocess": (prepared - decoded) * 1e3, "network": (networked - prepared) * 1e3,
+        # Without detections `prepare` also ranks the proposals (reported on their own).
+        "decode": (decoded - start) * 1e3, "proposals": scene.timings_ms.get("proposals", 0.0),
+        "preprocess": (prepared - decoded) * 1e3 - scene.timings_ms.get("proposals", 0.0), "network": (networked - prepared) * 1e3,
+        # Without detections: the later-ranked proposal crops' cut and network pass.
+        "proposal_crops": timings.get("proposal_crops", 0.0),
         "registration": timings.get("registration", (end - networked) * 1e3),
         # Cutting the second, re-centred crop of each detection and its network pass, when the model
         # recentres (its search is in registration).

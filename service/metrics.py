@@ -19,7 +19,7 @@ from prometheus_client import gc_collector, platform_collector, process_collecto
 
 __all__ = ["CONTENT_TYPE_LATEST", "STAGES", "ServiceMetrics"]
 
-STAGES = ("decode", "preprocess", "network", "registration", "refine", "recentre", "fallback")
+STAGES = ("decode", "preprocess", "proposals", "network", "proposal_crops", "registration", "refine", "recentre", "fallback")
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 0.75, 1.0, 1.5, 2.5, 5.0, 10.0, 30.0)
 STAGE_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -189,9 +189,11 @@ def real_negative_report(estimator: PoseEstimator, split: str | Path, threshold:
 def calibrate(
     bundle: ModelBundle, splits: list[str | Path], seed: int, eval_split: str | Path | None = None,
     real_negatives: str | Path | None = None, max_frames: int | None = None, feature_names: tuple[str, ...] = FEATURE_NAMES,
+    eval_max_frames: int | None = None, samples_out: dict[str, list[Sample]] | None = None,
 ) -> dict[str, Any]:
     """Fit the confidence on `splits` (never the test split) and report it: the manifest's
-    `confidence` section ({"model", "threshold", "calibration"})."""
+    `confidence` section ({"model", "threshold", "calibration"}). `samples_out`, when given,
+    receives the labelled samples ("fit", "held_out")."""
     estimator = PoseEstimator(bundle)
     fit_samples = [s for i, split in enumerate(splits) for s in collect_samples(estimator, split, seed + i, max_frames)]
     labels = np.array([s.right for s in fit_samples], bool)
@@ -199,11 +201,16 @@ def calibrate(
         raise ValueError(f"the calibration splits gave {int(labels.sum())} right of {len(labels)} poses: both outcomes are needed")
     model = ConfidenceModel.fit(np.array([s.features for s in fit_samples]), labels.astype(np.float64), feature_names=feature_names)
     report: dict[str, Any] = {"splits": [str(s) for s in splits], "seed": seed, "fit": score_samples(model, fit_samples)}
+    if samples_out is not None:
+        samples_out["fit"] = fit_samples
     section: dict[str, Any] = {"model": model.model_dump(mode="json"), "threshold": THRESHOLD, "calibration": report}
     bundle.manifest["confidence"] = section
     scored = PoseEstimator(bundle)  # the new confidence in the searches that follow
     if eval_split is not None:
-        report["held_out"] = {"split": str(eval_split), **score_samples(model, collect_samples(scored, eval_split, seed + 1000, max_frames))}
+        held_out = collect_samples(scored, eval_split, seed + 1000, eval_max_frames)
+        report["held_out"] = {"split": str(eval_split), **score_samples(model, held_out)}
+        if samples_out is not None:
+            samples_out["held_out"] = held_out
     if real_negatives is not None:
         report["real_negatives"] = real_negative_report(scored, real_negatives)
     return section
@@ -216,15 +223,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", action="append", required=True, help="calibration BOP split (repeat for several renderers)")
     parser.add_argument("--eval-split", default=None, help="held-out BOP split to report on")
     parser.add_argument("--real-negatives", default=None, help="real frames without catalogue objects (BOP layout, no masks)")
-    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--max-frames", type=int, default=None, help="frames of each calibration split")
+    parser.add_argument("--eval-max-frames", type=int, default=None, help="frames of the held-out split")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--json", default=None, help="write the confidence section here")
+    parser.add_argument("--samples", default=None, help="write the labelled samples here (JSON)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model)
-    section = calibrate(bundle, args.split, args.seed, args.eval_split, args.real_negatives, args.max_frames)
+    samples: dict[str, list[Sample]] = {}
+    section = calibrate(
+        bundle, args.split, args.seed, args.eval_split, args.real_negatives, args.max_frames, eval_max_frames=args.eval_max_frames,
+        samples_out=samples,
+    )
+    if args.samples:
+        Path(args.samples).write_text(json.dumps({k: [asdict(s) for s in v] for k, v in samples.items()}))
     print(json.dumps(section["calibration"], indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(section, indent=1))

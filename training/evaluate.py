@@ -120,19 +120,39 @@ def evaluate_bundle(
         feats = estimator.scene_features([scene])[0]
         shared_ms = (time.perf_counter() - start) * 1e3
         crops = {(c.object_id, c.bbox): (c.points_mm, c.pixels, f) for c, f in zip(scene.crops, feats.crops)}
-        for inst, box in zip(instances, boxes):
+        # Without boxes each object is solved once, for as many instances as it has here, and
+        # each pose goes to the nearest of its instances (BOP's matching of estimates to truths).
+        box_free: dict[int, dict[str, Any]] = {}
+        if prior != "gt":
+            for obj_id in sorted({i.obj_id for i in instances}):
+                mine = [k for k, i in enumerate(instances) if i.obj_id == obj_id]
+                start = time.perf_counter()
+                found, _, _ = estimator.solve(scene, feats, objects=[obj_id], max_instances=len(mine), refine=refine)
+                per_instance_ms = (time.perf_counter() - start) * 1e3 / len(mine)
+                free = list(mine)
+                for pose in found:
+                    k = min(free, key=lambda j: float(np.linalg.norm(np.asarray(instances[j].t, np.float64).reshape(3) - pose.t)))
+                    box_free[k] = {"pose": pose, "ms": per_instance_ms}
+                    free.remove(k)
+                for k in free:
+                    box_free[k] = {"pose": None, "ms": per_instance_ms}
+        for k, (inst, box) in enumerate(zip(instances, boxes)):
             entry = bundle.objects[inst.obj_id]
             detections = [Detection(inst.obj_id, box)] if box else []
-            start = time.perf_counter()
-            poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=detections, refine=refine)
-            solve_ms = (time.perf_counter() - start) * 1e3
+            if prior == "gt":
+                start = time.perf_counter()
+                poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=detections, refine=refine)
+                solve_ms = (time.perf_counter() - start) * 1e3
+            else:
+                poses = [box_free[k]["pose"]] if box_free[k]["pose"] is not None else []
+                solve_ms = box_free[k]["ms"]
             model_points = entry.points_mm.cpu().numpy().astype(np.float64)
             R_gt, t_gt = np.asarray(inst.R, np.float64), np.asarray(inst.t, np.float64).reshape(3)
             # FMR's inlier ratio: mutual matches inside this instance's visible mask, in the
             # features the estimator matched (its detection crop, else the whole scene).
             crop = crops.get((inst.obj_id, box)) if box else None
             points_mm, pixels, cloud_feats = crop if crop else (scene.points_mm, scene.pixels, feats.whole)
-            in_mask = inst.mask_visib[pixels[:, 0], pixels[:, 1]]
+            in_mask = inst.mask_visib[pixels[:, 0], pixels[:, 1]] if len(pixels) else np.zeros(0, bool)
             ratio = unseen = 0.0
             if in_mask.sum() >= 3:
                 idx = np.flatnonzero(in_mask)

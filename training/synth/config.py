@@ -85,6 +85,7 @@ class ViewConfig(_Strict):
     light_elevation_deg: Range = (25.0, 90.0)
     shadows: bool = True
     rgb_noise_std: float = Field(2.0, ge=0, description="Gaussian pixel noise, in 0-255 units")
+    tint_strength: float = Field(0.15, ge=0, lt=1, description="each colour channel of the light is scaled by 1 - this x U(0, 1)")
     min_visible_objects: int = Field(1, ge=0, description="views with fewer objects >= 10 % visible are redrawn")
     max_view_attempts: int = Field(20, ge=1)
 

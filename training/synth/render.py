@@ -98,7 +98,7 @@ def sample_view(layout: Layout, cfg: ViewConfig, rng: np.random.Generator) -> Vi
     lel, laz = np.deg2rad(rng.uniform(*cfg.light_elevation_deg)), rng.uniform(0, 2 * np.pi)
     light = np.array([np.cos(lel) * np.cos(laz), np.cos(lel) * np.sin(laz), np.sin(lel)])
     return ViewParams(R_c_w=R, t_c_w=t, light_dir=light, ambient=float(rng.uniform(*cfg.ambient)),
-                      diffuse=float(rng.uniform(*cfg.diffuse)), tint=1.0 - 0.15 * rng.random(3),
+                      diffuse=float(rng.uniform(*cfg.diffuse)), tint=1.0 - cfg.tint_strength * rng.random(3),
                       background=rng.random(3) * 0.8)
 
 

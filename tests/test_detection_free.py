@@ -1,0 +1,103 @@
+"""Requests without detections on the bundled model: proposals, then crop searches (fcgf6d.detection_free).
+
+Frames are fresh renders (seeds no split uses) at the LM-O camera's full size, sent through the
+real HTTP service on the bundled store.
+"""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from conftest import RenderedFrame, compare_poses_to_ground_truth
+from model_store import ModelStore, default_root
+from paths import LMO_MODELS
+
+pytestmark = [pytest.mark.model, pytest.mark.slow]
+
+
+def _render(seed: int, objects: tuple[int, int], second_instance: float) -> RenderedFrame:
+    from fcgf6d.objects import LMO_NAMES, load_catalogue
+    from training.synth.config import LayoutConfig, SynthConfig
+    from training.synth.writer import render_scene
+
+    catalogue = load_catalogue(LMO_MODELS, names=LMO_NAMES)
+    cfg = SynthConfig(layout=LayoutConfig(objects_per_scene=objects, second_instance_prob=second_instance), frames_per_scene=1)
+    (frame,) = render_scene(catalogue, cfg, seed, 0, nthreads=1)
+    instances = [
+        {"obj_id": int(i.obj_id), "R": np.asarray(i.R_m2c), "t": np.asarray(i.t_m2c), "visib_fract": float(i.visib_fract),
+         "bbox_visib": list(i.bbox_visib), "mask_visib": np.asarray(i.mask_visib, bool)}
+        for i in frame.instances
+    ]
+    return RenderedFrame(
+        rgb=frame.rgb, depth=frame.depth_mm, K=np.asarray(frame.K, np.float64),
+        rgb_png=cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes(),
+        depth_png=cv2.imencode(".png", frame.depth_mm)[1].tobytes(), instances=instances,
+    )
+
+
+@pytest.fixture(scope="module")
+def server(live_server):
+    with live_server(model_store=default_root(), reload_poll_s=0, cpu_threads=2, request_timeout_s=120) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def threshold() -> float:
+    return float(ModelStore(default_root()).read_manifest("lmo@production")["confidence"]["threshold"])
+
+
+def _estimate(server, frame: RenderedFrame, **parts) -> dict:
+    response = httpx.post(f"{server.url}/estimate", files=frame.parts(**parts), timeout=120)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def test_a_frame_without_detections_gets_most_objects_within_a_tenth_of_their_diameter(server, lmo_catalogue, threshold) -> None:
+    frame = _render(seed=6161, objects=(6, 6), second_instance=0.0)
+    visible = {i["obj_id"] for i in frame.instances if i["visib_fract"] >= 0.5}
+    answer = _estimate(server, frame)  # all objects, no detections
+    assert "proposals" in answer["timings_ms"]
+    matched = compare_poses_to_ground_truth(answer["poses"], frame, lmo_catalogue)
+    right = {m["object_id"] for m in matched if m["success"]}
+    assert len(right & visible) >= 0.6 * len(visible), (right, visible)
+    # Confident answers are right: an object not in the frame, or a wrong pose, stays below the threshold.
+    confident_wrong = [m for m, p in zip(matched, answer["poses"]) if p["confidence"] >= threshold and not m["success"]]
+    assert len(confident_wrong) <= 1, confident_wrong
+
+
+def test_an_object_not_in_the_frame_comes_back_below_the_threshold(server, threshold) -> None:
+    frame = _render(seed=6262, objects=(3, 3), second_instance=0.0)
+    present = {i["obj_id"] for i in frame.instances}
+    absent = sorted({1, 5, 6, 8, 9, 10, 11, 12} - present)
+    answer = _estimate(server, frame, objects=absent)
+    for pose in answer["poses"]:
+        assert pose["confidence"] < threshold, pose
+    assert set(answer["not_found"]) | {p["object_id"] for p in answer["poses"]} == set(absent)
+
+
+def test_two_instances_of_one_object_both_come_back_with_max_instances_2(server, lmo_catalogue) -> None:
+    frame = _render(seed=6363, objects=(3, 3), second_instance=1.0)
+    ids = [i["obj_id"] for i in frame.instances if i["visib_fract"] >= 0.5]
+    twice = sorted({i for i in ids if ids.count(i) == 2})
+    assert twice, "the layout was asked for a second instance"
+    answer = _estimate(server, frame, objects=twice[:1], max_instances=2)
+    matched = compare_poses_to_ground_truth(answer["poses"], frame, lmo_catalogue)
+    assert [p["instance"] for p in answer["poses"]] == [0, 1]
+    # Two distinct instances, each within 0.1 d of its own ground truth.
+    assert sum(m["success"] for m in matched) == 2, matched
+    t0, t1 = (np.asarray(p["t"]) for p in answer["poses"])
+    assert np.linalg.norm(t0 - t1) > 0.5 * lmo_catalogue[[o.id for o in lmo_catalogue].index(twice[0])].diameter_mm
+
+
+def test_detections_still_take_the_boxed_path(server) -> None:
+    frame = _render(seed=6161, objects=(6, 6), second_instance=0.0)
+    inst = max(frame.instances, key=lambda i: i["visib_fract"])
+    answer = _estimate(server, frame, objects=[inst["obj_id"]], detections=[{"object_id": inst["obj_id"], "bbox": inst["bbox_visib"]}])
+    assert "proposals" not in answer["timings_ms"] or answer["timings_ms"]["proposals"] is None
+    assert json.dumps(answer["poses"])  # a pose answer, boxed
+    assert [p["object_id"] for p in answer["poses"]] == [inst["obj_id"]]
