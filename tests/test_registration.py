@@ -458,7 +458,7 @@ def test_logistic_fit_recovers_calibrated_probabilities() -> None:
     rng = np.random.default_rng(6)
     x = rng.normal(size=(4000, 2))
     y = (rng.random(4000) < 1 / (1 + np.exp(-(1.5 * x[:, 0] - 1.0 * x[:, 1] + 0.5)))).astype(float)
-    model = ConfidenceModel.fit(x, y, l2=1e-4, feature_names=("a", "b"))
+    model = ConfidenceModel.fit(x, y, l2=1e-4, feature_names=("inlier_ratio", "rmse_rel"))
     np.testing.assert_allclose(model.weights, [1.5, -1.0], atol=0.15)
     assert model.bias == pytest.approx(0.5, abs=0.15)
 
@@ -476,7 +476,7 @@ def test_confidence_model_validation() -> None:
 
 def test_default_model_ranks_clean_above_bad_poses() -> None:
     model = ConfidenceModel.default()
-    assert model.feature_names == FEATURE_NAMES
+    assert model.feature_names == FEATURE_NAMES[:6]  # the geometric features (GEOMETRIC_FEATURE_NAMES)
     clean = np.array([np.log1p(30), 0.2, 0.4, 0.8, 0.02, np.log1p(400)])
     on_clutter = np.array([np.log1p(7), 0.01, 0.6, 0.2, 0.3, np.log1p(400)])
     assert model(clean) > 0.8 and model(on_clutter) < 0.05

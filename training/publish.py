@@ -184,8 +184,15 @@ def publish_networks(
     command: str | None = None,
     extra: dict[str, Any] | None = None,
     estimator: dict[str, Any] | None = None,
+    confidence: dict[str, Any] | None = None,
+    eval_priors: tuple[str, ...] | None = None,
 ) -> int:
-    """Compute the object cache, optionally calibrate and evaluate, and publish a new version."""
+    """Compute the object cache, optionally calibrate and evaluate, and publish a new version.
+
+    confidence: a ready `confidence` section (`python -m training.calibrate --json`) instead of
+        calibrating on `calib_split`. eval_priors: the priors the held-out metrics are measured
+        with (default: `prior`); the first one's are `metrics.summary`, all of them `metrics.by_prior`.
+    """
     objects = build_object_cache(object_net, catalogue, preprocess, seed=seed)
     files = bundle_files(scene_net, object_net, objects)
     manifest: dict[str, Any] = {
@@ -202,6 +209,9 @@ def publish_networks(
         "estimator": EstimatorConfig.model_validate(estimator or {}).model_dump(exclude_unset=True),
         **(extra or {}),
     }
+    if confidence is not None:
+        ConfidenceModel.model_validate(confidence["model"])  # refuse a malformed section before any work
+        manifest["confidence"] = confidence
     if calib_split or eval_split:
         from safetensors.torch import load as load_safetensors
 
@@ -214,12 +224,16 @@ def publish_networks(
         )
         if calib_split:
             manifest["confidence"] = calibrate_confidence(bundle, calib_split, prior=prior, max_frames=max_frames)
-            bundle.manifest["confidence"] = manifest["confidence"]
+        bundle.manifest["confidence"] = manifest.get("confidence")
         if eval_split:
             from training.evaluate import evaluate_bundle
 
-            report = evaluate_bundle(bundle, eval_split, None, prior=prior, max_frames=max_frames)
-            manifest["metrics"] = {"split": str(eval_split), "prior": prior, "summary": report.summary, "per_object": report.rows}
+            by_prior = {}
+            for p in eval_priors or (prior,):
+                report = evaluate_bundle(bundle, eval_split, None, prior=p, max_frames=max_frames)
+                by_prior[p] = {"summary": report.summary, "per_object": report.rows}
+            first = next(iter(by_prior))
+            manifest["metrics"] = {"split": str(eval_split), "prior": first, **by_prior[first], "by_prior": by_prior}
     version = store.publish(name, files, _json_safe(manifest))
     if promote:
         store.promote(name, version, promote)
@@ -308,7 +322,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--store", default=None, help="model store root (default: the bundled store)")
     parser.add_argument("--calib-split", default=None, help="BOP split to calibrate the confidence on")
     parser.add_argument("--eval-split", default=None, help="held-out BOP split whose metrics go into the manifest")
-    parser.add_argument("--prior", choices=["none", "gt"], default="none")
+    parser.add_argument("--prior", choices=["none", "gt"], default="none", help="detection prior of the calibration (and of the metrics)")
+    parser.add_argument("--eval-prior", choices=["none", "gt"], nargs="+", default=None,
+                        help="priors of the held-out metrics (default: --prior); the first is the summary")
+    parser.add_argument("--confidence", default=None, help="a confidence section from python -m training.calibrate --json")
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--promote", default=None, help="alias to point at the new version")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -326,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--estimator: {exc}")
     common: dict[str, Any] = dict(
         calib_split=args.calib_split, eval_split=args.eval_split, prior=args.prior, max_frames=args.max_frames,
-        promote=args.promote, estimator=estimator,
+        promote=args.promote, estimator=estimator, eval_priors=tuple(args.eval_prior) if args.eval_prior else None,
+        confidence=json.loads(Path(args.confidence).read_text()) if args.confidence else None,
         command="python -m training.publish " + shlex.join(sys.argv[1:] if argv is None else argv),
     )
     if args.run:
