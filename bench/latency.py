@@ -41,7 +41,7 @@ from records import record, write_records  # noqa: E402
 from service.imaging import decode_depth, decode_rgb  # noqa: E402
 from service.loader import load_model  # noqa: E402
 
-DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models"
+DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "data" / "lmo" / "models"
 STAGES = ("decode", "preprocess", "network", "registration", "recentre", "fallback", "total")
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 def _parse() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--models", default=None, help="BOP models folder (default: ../shared/data/lmo/models)")
+    parser.add_argument("--models", default=None, help="BOP models folder (default: data/lmo/models)")
     parser.add_argument("--objects", type=int, nargs="*", default=None, help="object ids (default: all)")
     parser.add_argument("--inlier-ratios", type=float, nargs="+", default=[0.05, 0.1, 0.3])
     parser.add_argument("--iterations", type=int, nargs="+", default=[1000, 10000, 50000])
@@ -63,7 +63,7 @@ from fcgf6d.registration.icp import facing_camera  # noqa: E402
 from records import record, write_records  # noqa: E402
 
 
-DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models"
+DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "data" / "lmo" / "models"
 
 
 def make_problem(

@@ -26,7 +26,7 @@ def cpu_seconds() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models"
+DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "data" / "lmo" / "models"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,7 +40,7 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     """The suite runs on data rendered from the shared LM-O models: refuse to run without them
     rather than skipping half the tests."""
     if not LMO_MODELS.is_dir():
-        raise pytest.UsageError(f"LM-O models not found at {LMO_MODELS}: lay out ../shared beside the repository or set FCGF6D_SHARED")
+        raise pytest.UsageError(f"LM-O models not found at {LMO_MODELS}: they are vendored in data/lmo (or set FCGF6D_SHARED)")
 
 # The tiny test network: 2 x 75k parameters, a 20 ms CPU pass on a 3,000-voxel scene.
 TINY_UNET = dict(

@@ -1,12 +1,18 @@
-"""Where the tests find the shared object models: `../shared` beside the repository (as CI lays
-it out), or the folder named by FCGF6D_SHARED."""
+"""Where the tests find their data: the LM-O models vendored in ``data/lmo`` (a clone alone runs the
+suite), unless ``FCGF6D_SHARED`` names a shared folder laid out as ``<shared>/data/lmo/models``.
+
+HOPE models are not vendored: they exist only under ``FCGF6D_SHARED`` or ``../shared``.
+"""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-SHARED = Path(os.environ.get("FCGF6D_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-LMO_MODELS = SHARED / "data" / "lmo" / "models"
+REPO = Path(__file__).resolve().parents[1]
+_SHARED_ENV = os.environ.get("FCGF6D_SHARED")
+SHARED = Path(_SHARED_ENV) if _SHARED_ENV else REPO.parent / "shared"
+LMO_DIR = SHARED / "data" / "lmo" if _SHARED_ENV else REPO / "data" / "lmo"
+LMO_MODELS = LMO_DIR / "models"
 HOPE_MODELS = SHARED / "data" / "hope" / "models"
-API_MD = SHARED / "API.md"
+API_MD = REPO / "docs" / "API.md"

@@ -1,6 +1,6 @@
 """Publish trained networks to the model store, with the object-feature cache and the manifest.
 
-    python -m training.publish --run runs/demo --models ../shared/data/lmo/models --name lmo \\
+    python -m training.publish --run runs/demo --models data/lmo/models --name lmo \\
         [--calib-split data/synth_lmo_calib] [--eval-split data/synth_lmo_test] [--promote production]
     python -m training.publish --from-version lmo@6 --models ... --estimator '{...}' ...
 

@@ -1,7 +1,7 @@
 """Compact pre-processed training samples, so training needs only numpy, torch and OpenCV.
 
     python -m training.samples --split data/synth_lmo_dev --out data/samples_dev \\
-        --models /work/shared/data/lmo/models
+        --models data/lmo/models
 
 Layout of a samples folder:
 - `meta.json`: preprocessing parameters and the frame index (per frame its file and, per

@@ -1,5 +1,5 @@
 # FCGF6D on LM-O, the paper's setting (DESIGN.md "Method parameters"); a GPU run.
-# Samples: python -m training.samples --split <pbr split> --out data/samples_lmo_train --models ../shared/data/lmo/models
+# Samples: python -m training.samples --split <pbr split> --out data/samples_lmo_train --models data/lmo/models
 name: lmo
 seed: 0
 batch_size: 8                # pairs per step (per process under torchrun)
