@@ -1,6 +1,7 @@
 """Versioned model store: how training hands checkpoints to the service.
 
-A store is a folder (local, or a volume shared by several service replicas) holding
+A store is a folder (local, or a volume shared by several service replicas) or an S3 bucket
+prefix (``s3://bucket/prefix``, see `model_store.objstore`) holding
 ``<model>/versions/<n>/`` (immutable: a manifest plus safetensors/JSON files) and
 ``<model>/aliases.json`` (``production`` -> 3, ...). It knows only files and manifests.
 
@@ -21,6 +22,7 @@ from .errors import (
     LockTimeout,
     ModelStoreError,
     NotFound,
+    StorageUnavailable,
     UnsupportedFormat,
 )
 from .manifest import FORMAT_VERSION, STORE_KEYS
@@ -43,6 +45,7 @@ __all__ = [
     "ModelStoreError",
     "NotFound",
     "ResolvedVersion",
+    "StorageUnavailable",
     "UnsupportedFormat",
     "default_root",
     "parse_ref",

@@ -8,6 +8,9 @@
     python -m model_store promote NAME VERSION ALIAS [--no-verify]
     python -m model_store unalias NAME ALIAS
     python -m model_store gc NAME --keep N
+    python -m model_store copy SRC_ROOT DST_ROOT [--model NAME]
+
+A root is a folder or ``s3://bucket/prefix`` (credentials and endpoint the usual AWS way).
 
 Tables by default, one JSON document on stdout with ``--json``. Failures exit with 1 and a
 one-line ``error: ...`` on stderr (usage errors exit with 2).
@@ -25,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import Corrupt, ModelStoreError
+from .s3 import client_errors
 from .store import ModelStore, default_root
 
 
@@ -95,10 +99,10 @@ def _cmd_show(store: ModelStore, args: argparse.Namespace) -> Any:
     resolved = store.resolve(args.ref)
     manifest = store.read_manifest(resolved)
     aliases = _aliases_by_version(store, resolved.name).get(resolved.version, [])
-    record = {"name": resolved.name, "version": resolved.version, "path": str(resolved.path),
+    record = {"name": resolved.name, "version": resolved.version, "path": store.location(resolved),
               "aliases": aliases, "manifest": manifest}
     summary = [
-        ["ref", resolved.ref], ["path", resolved.path], ["aliases", ", ".join(aliases) or "-"],
+        ["ref", resolved.ref], ["path", store.location(resolved)], ["aliases", ", ".join(aliases) or "-"],
         ["created_at", manifest["created_at"]], ["format_version", manifest["format_version"]],
     ]
     for key in ("command", "code_revision", "seed"):
@@ -142,8 +146,8 @@ def _read_manifest_arg(value: str | None) -> dict[str, Any]:
 def _cmd_publish(store: ModelStore, args: argparse.Namespace) -> Any:
     version = store.publish(args.name, Path(args.source), _read_manifest_arg(args.manifest))
     resolved = store.resolve(f"{args.name}@{version}")
-    record = {"name": resolved.name, "version": version, "path": str(resolved.path)}
-    return record, f"published {resolved.ref} at {resolved.path}"
+    record = {"name": resolved.name, "version": version, "path": store.location(resolved)}
+    return record, f"published {resolved.ref} at {store.location(resolved)}"
 
 
 def _cmd_promote(store: ModelStore, args: argparse.Namespace) -> Any:
@@ -164,10 +168,24 @@ def _cmd_gc(store: ModelStore, args: argparse.Namespace) -> Any:
     return asdict(report), format_table(["GC " + args.name, ""], rows)
 
 
+def _cmd_copy(store: ModelStore, args: argparse.Namespace) -> Any:
+    from .copy import copy_store
+
+    src, dst = ModelStore(args.src), ModelStore(args.dst)
+    report = copy_store(src, dst, args.model)
+    rows = [
+        [name, ", ".join(map(str, report.copied[name])) or "-", ", ".join(map(str, report.skipped[name])) or "-",
+         ", ".join(f"{a}={v}" for a, v in report.aliases[name].items()) or "-"]
+        for name in report.copied
+    ]
+    text = format_table(["MODEL", "COPIED", "ALREADY THERE", "ALIASES"], rows) if rows else "(no models)"
+    return {"src": str(src.root), "dst": str(dst.root), **asdict(report)}, f"{text}\n{format_bytes(report.bytes)} copied to {dst.root}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser; ``--root`` and ``--json`` work before or after the command."""
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--root", default=argparse.SUPPRESS, help="store folder (default: $POSE_MODEL_STORE or the bundled store)")
+    common.add_argument("--root", default=argparse.SUPPRESS, help="store folder or s3://bucket/prefix (default: $POSE_MODEL_STORE or the bundled store)")
     common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print one JSON document")
     parser = argparse.ArgumentParser(prog="python -m model_store", description=__doc__.split("\n")[0], parents=[common])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -198,6 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep", type=int, required=True, metavar="N", help="newest versions to keep (>= 1)")
     p.add_argument("--stale-tmp-hours", type=float, default=1.0, metavar="H",
                    help="delete unfinished publishes older than H hours (default 1)")
+    p = add("copy", _cmd_copy, "copy every version and alias from SRC_ROOT to DST_ROOT (numbers kept)")
+    p.add_argument("src", metavar="SRC_ROOT", help="folder or s3://bucket/prefix")
+    p.add_argument("dst", metavar="DST_ROOT", help="folder or s3://bucket/prefix")
+    p.add_argument("--model", action="append", metavar="NAME", help="only this model (repeatable)")
     return parser
 
 
@@ -205,10 +227,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; return the exit code (0 ok, 1 failure, 2 usage)."""
     args = build_parser().parse_args(argv)
     as_json = getattr(args, "json", False)
-    store = ModelStore(getattr(args, "root", None) or default_root())
     try:
+        store = ModelStore(getattr(args, "root", None) or default_root())
         record, text = args.func(store, args)
-    except (ModelStoreError, ValueError, TypeError, OSError) as exc:
+    except (ModelStoreError, ValueError, TypeError, OSError, ImportError, *client_errors()) as exc:
         if as_json and args.command == "verify" and isinstance(exc, Corrupt):
             print(json.dumps({"ref": exc.ref, "ok": False, "problems": exc.problems}, indent=2))
         message = " ".join(str(exc).split())  # one line, whatever the exception text holds

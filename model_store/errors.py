@@ -53,3 +53,8 @@ class UnsupportedFormat(ModelStoreError):
 
 class LockTimeout(ModelStoreError, TimeoutError):
     """The model's lock file could not be locked in time (another writer holds it)."""
+
+
+class StorageUnavailable(ModelStoreError, OSError):
+    """The storage behind the store (an S3 endpoint) refused or failed a request: credentials,
+    permissions, a missing bucket, the network."""

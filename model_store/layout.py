@@ -27,9 +27,14 @@ TMP_PREFIX = ".tmp-"
 TRASH_PREFIX = ".trash-"
 
 
-def default_root() -> Path:
-    """The store root used when none is given: ``$POSE_MODEL_STORE``, else the bundled store."""
+def default_root() -> Path | str:
+    """The store root used when none is given: ``$POSE_MODEL_STORE``, else the bundled store.
+
+    An ``s3://bucket/prefix`` value is returned as that string (a Path would collapse the ``//``).
+    """
     env = os.environ.get(ENV_ROOT)
+    if env and env.startswith("s3://"):
+        return env
     return Path(env) if env else Path(__file__).resolve().parent / "bundled"
 
 

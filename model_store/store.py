@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from . import fsio
-from .errors import Corrupt, InvalidFileName, NotFound
+from .backend import is_s3_uri
+from .errors import Corrupt, InvalidFileName, ModelStoreError, NotFound
 from .layout import ALIASES_NAME, LOCK_NAME, TMP_PREFIX, TRASH_PREFIX, VERSIONS_DIR
 from .layout import GcReport, Ref, ResolvedVersion, default_root, read_aliases, version_numbers
 from .manifest import build_manifest, check_content, check_files, parse_manifest
@@ -42,6 +43,14 @@ class ModelStore:
         lock_timeout_s: how long a writer waits for another writer of the same model.
     """
 
+    def __new__(cls, root: object = None, **kwargs: Any) -> ModelStore:
+        # The root picks the backend: "s3://bucket/prefix" (also $POSE_MODEL_STORE) -> ObjectStore.
+        if cls is ModelStore and is_s3_uri(root if root is not None else default_root()):
+            from .objstore import ObjectStore
+
+            return super().__new__(ObjectStore)
+        return super().__new__(cls)
+
     def __init__(self, root: str | os.PathLike[str] | None = None, *, lock_timeout_s: float = 30.0) -> None:
         if lock_timeout_s <= 0:
             raise ValueError(f"lock_timeout_s must be > 0, got {lock_timeout_s}")
@@ -50,6 +59,10 @@ class ModelStore:
 
     def __repr__(self) -> str:
         return f"ModelStore({str(self.root)!r})"
+
+    def location(self, resolved: ResolvedVersion) -> str:
+        """Where a version's files are, for people: its folder (an ``s3://`` URI for object stores)."""
+        return str(resolved.path)
 
     # ----------------------------------------------------------------- listing
 
@@ -306,6 +319,47 @@ class ModelStore:
                     if not fsio.is_rename_collision(exc):
                         raise
         raise RuntimeError(f"could not find a free version number for {name!r} after 1000 tries")
+
+    def import_version(self, name: str, version: int, manifest_bytes: bytes, files: Mapping[str, bytes]) -> None:
+        """Write version `version` with exactly this manifest (``copy`` between stores keeps numbers).
+
+        The files are checked against the manifest while they are staged; the folder is then renamed
+        into ``versions/<version>`` under the model lock, which fails when that number is taken.
+
+        Raises:
+            Corrupt: the manifest or a file does not match it. ModelStoreError: the number is taken.
+        """
+        check_model_name(name)
+        ref = f"{name}@{version}"
+        manifest = parse_manifest(manifest_bytes, ref, name, version)
+        if set(files) != set(manifest["files"]):
+            raise Corrupt(ref, {n: "missing or unlisted" for n in set(files) ^ set(manifest["files"])})
+        model_dir = self._model_dir(name, must_exist=False)
+        versions_dir = model_dir / VERSIONS_DIR
+        versions_dir.mkdir(parents=True, exist_ok=True)
+        tmp = model_dir / f"{TMP_PREFIX}{uuid.uuid4().hex}"
+        tmp.mkdir()
+        try:
+            specs = stage_files(tmp, collect_files(dict(files)))
+            for file_name, spec in specs.items():
+                if spec != manifest["files"][file_name]:
+                    raise Corrupt(ref, {file_name: "size or sha256 does not match the manifest"})
+            fsio.write_new_file(tmp / MANIFEST_NAME, manifest_bytes)
+            os.chmod(tmp / MANIFEST_NAME, fsio.READ_ONLY_FILE)
+            fsio.fsync_dir(tmp)
+            with self._lock(model_dir):
+                try:
+                    os.rename(tmp, versions_dir / str(version))
+                except OSError as exc:
+                    if fsio.is_rename_collision(exc):
+                        raise ModelStoreError(f"{ref} is taken in {self.root}") from None
+                    raise
+        except BaseException:
+            if tmp.exists():
+                fsio.remove_tree(tmp)
+            raise
+        os.chmod(versions_dir / str(version), fsio.READ_ONLY_DIR)
+        fsio.fsync_dir(versions_dir)
 
     def promote(self, name: str, version: int | str, alias: str, *, verify: bool = True) -> ResolvedVersion:
         """Point `alias` of `name` at `version` (a number, ``latest`` or another alias).
