@@ -211,6 +211,15 @@ class LocalBackend:
 
     def delete(self, keys: list[str]) -> None:
         for key in keys:
+            path = self._path(key)
             with contextlib.suppress(FileNotFoundError):
-                self._path(key).unlink()
+                path.unlink()
+            # Folders exist only as key prefixes do: drop the ones this left empty.
+            for parent in path.parents:
+                if parent == self.root or not parent.is_relative_to(self.root):
+                    break
+                try:
+                    parent.rmdir()
+                except OSError:  # not empty (or gone): the folders above are not empty either
+                    break
 

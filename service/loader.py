@@ -18,6 +18,7 @@ from fcgf6d.bundle import ModelBundle, load_bundle_from_store
 from fcgf6d.estimator import EstimatorConfig, PoseEstimator
 from model_store import LATEST, ModelStore, NotFound, ResolvedVersion, parse_ref
 from service.logging import log_fields
+from service.model_cache import localize
 from service.warmup import warm_up
 
 __all__ = ["LoadedModel", "load_model", "resolve_device", "resolve_served"]
@@ -106,7 +107,9 @@ def load_model(
     """
     start = time.perf_counter()
     try:
-        bundle = load_bundle_from_store(store, resolved, device)
+        # An s3:// store: download and verify into the local cache; the served ref stays `resolved`.
+        source_store, source = localize(store, resolved)
+        bundle = load_bundle_from_store(source_store, source, device)
     except ValueError as exc:
         raise ValueError(f"{resolved.ref}: {exc}") from exc
     estimator = PoseEstimator(bundle, estimator_cfg)
