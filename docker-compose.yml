@@ -179,9 +179,95 @@ services:
       timeout: 5s
       retries: 5
 
+
+  # ---- profile `scale`: replicas behind a load balancer, the model store in a bucket ----------
+  #   docker compose --profile scale up -d --scale pose=3     then http://127.0.0.1:8080
+  # MinIO holds the store (s3://models/store); models-upload copies the served version of the
+  # bundled store into it once; every `pose` replica follows POSE_MODEL there (hot reload when the
+  # alias moves) with its own verified local cache; Envoy routes to replicas whose /readyz is 200;
+  # Prometheus finds the replicas by DNS (docker/prometheus.yml, job pose-service). docs/deploy.md.
+  minio:
+    profiles: [scale]
+    image: minio/minio:RELEASE.2024-10-13T13-34-11Z
+    restart: unless-stopped
+    command: [server, /data, --console-address, ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-pose-models}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-change-this-password}
+    volumes:
+      - minio-data:/data
+    # The S3 API stays on the compose network; the console on loopback only.
+    ports:
+      - "127.0.0.1:${MINIO_CONSOLE_PORT:-9001}:9001"
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+
+  models-upload:
+    profiles: [scale]
+    build:
+      context: .
+      dockerfile: docker/service.Dockerfile
+      args:
+        BASE_IMAGE: ubuntu:24.04
+        TORCH_INDEX: https://download.pytorch.org/whl/cpu
+    image: fcgf6d/pose-service:cpu
+    restart: "no"
+    environment: &s3-env
+      AWS_ENDPOINT_URL: http://minio:9000
+      AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-pose-models}
+      AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:-change-this-password}
+      AWS_REGION: us-east-1
+    # Copies only the served version (and its aliases); a second run finds it there and copies nothing.
+    command: [python, -m, model_store, copy, /models, "s3://models/store", --ref, "${POSE_MODEL:-lmo@production}", --create-bucket]
+    depends_on:
+      minio:
+        condition: service_healthy
+
+  pose:
+    profiles: [scale]
+    build:
+      context: .
+      dockerfile: docker/service.Dockerfile
+      args:
+        BASE_IMAGE: ubuntu:24.04
+        TORCH_INDEX: https://download.pytorch.org/whl/cpu
+    image: fcgf6d/pose-service:cpu
+    restart: unless-stopped
+    environment:
+      <<: *s3-env
+      POSE_MODEL_STORE: s3://models/store
+      POSE_MODEL: ${POSE_MODEL:-lmo@production}
+      POSE_DEVICE: cpu
+      POSE_LOG_FORMAT: json
+      POSE_RELOAD_POLL_S: "2"
+    # No published port: replicas are reached through `lb` (and scraped by Prometheus) only.
+    expose:
+      - "8000"
+    depends_on:
+      models-upload:
+        condition: service_completed_successfully
+    stop_signal: SIGTERM
+    stop_grace_period: 30s
+
+  lb:
+    profiles: [scale]
+    image: envoyproxy/envoy:v1.31.0
+    restart: unless-stopped
+    command: [envoy, -c, /etc/envoy/envoy.yaml, --log-level, warn]
+    volumes:
+      - ./docker/envoy-scale.yaml:/etc/envoy/envoy.yaml:ro
+    ports:
+      - "${POSE_SCALE_PORT:-8080}:8000"
+    depends_on:
+      - pose
+
 volumes:
   # The model store shared by the service(s) and the trainer; seeded by models-init.
   models:
   runs:
   prometheus-data:
   grafana-data:
+  minio-data:

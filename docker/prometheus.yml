@@ -26,6 +26,22 @@ scrape_configs:
       - source_labels: [__meta_dns_name]
         target_label: service
 
+  # The `pose` replicas of the `scale` profile (`docker compose --profile scale up --scale pose=3`):
+  # one target per replica, found the same way. Their `job` label is set to pose-service so that
+  # the dashboard and the alert rules cover them unchanged; `service` tells them apart.
+  - job_name: pose-replicas
+    metrics_path: /metrics
+    dns_sd_configs:
+      - names: [pose]
+        type: A
+        port: 8000
+        refresh_interval: 15s
+    relabel_configs:
+      - source_labels: [__meta_dns_name]
+        target_label: service
+      - target_label: job
+        replacement: pose-service
+
   - job_name: prometheus
     static_configs:
       - targets: [localhost:9090]

@@ -38,13 +38,13 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     fi \
     && pip install -c /tmp/constraints.txt open3d
 
-# The service needs fcgf6d, model_store and service; training stays out of this image.
+# The service needs fcgf6d, model_store and service (with boto3 for s3:// stores); training stays out.
 COPY pyproject.toml README.md /src/
 COPY fcgf6d /src/fcgf6d
 COPY model_store /src/model_store
 COPY service /src/service
 RUN --mount=type=cache,target=/root/.cache/pip \
-    pip install -c /tmp/constraints.txt /src
+    pip install -c /tmp/constraints.txt '/src[s3]'
 
 # ---------------------------------------------------------------------------------------------
 FROM ${BASE_IMAGE} AS runtime

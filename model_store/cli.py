@@ -8,7 +8,7 @@
     python -m model_store promote NAME VERSION ALIAS [--no-verify]
     python -m model_store unalias NAME ALIAS
     python -m model_store gc NAME --keep N
-    python -m model_store copy SRC_ROOT DST_ROOT [--model NAME]
+    python -m model_store copy SRC_ROOT DST_ROOT [--model NAME] [--ref NAME@REF] [--create-bucket]
 
 A root is a folder or ``s3://bucket/prefix`` (credentials and endpoint the usual AWS way).
 
@@ -172,7 +172,12 @@ def _cmd_copy(store: ModelStore, args: argparse.Namespace) -> Any:
     from .copy import copy_store
 
     src, dst = ModelStore(args.src), ModelStore(args.dst)
-    report = copy_store(src, dst, args.model)
+    if args.create_bucket:
+        create = getattr(getattr(dst, "backend", None), "create_bucket", None)
+        if create is None:
+            raise ValueError(f"--create-bucket needs an s3:// destination, got {args.dst}")
+        create()
+    report = copy_store(src, dst, args.model, args.ref)
     rows = [
         [name, ", ".join(map(str, report.copied[name])) or "-", ", ".join(map(str, report.skipped[name])) or "-",
          ", ".join(f"{a}={v}" for a, v in report.aliases[name].items()) or "-"]
@@ -220,6 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("src", metavar="SRC_ROOT", help="folder or s3://bucket/prefix")
     p.add_argument("dst", metavar="DST_ROOT", help="folder or s3://bucket/prefix")
     p.add_argument("--model", action="append", metavar="NAME", help="only this model (repeatable)")
+    p.add_argument("--ref", metavar="NAME@REF", help="only this version (and the aliases pointing at it)")
+    p.add_argument("--create-bucket", action="store_true", help="create the destination bucket when it is missing")
     return parser
 
 

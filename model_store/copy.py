@@ -35,17 +35,22 @@ def _same_manifest(dst: ModelStore, name: str, version: int, manifest: dict) -> 
         return False
 
 
-def copy_store(src: ModelStore, dst: ModelStore, models: list[str] | None = None) -> CopyReport:
+def copy_store(src: ModelStore, dst: ModelStore, models: list[str] | None = None, ref: str | None = None) -> CopyReport:
     """Copy `models` (default: all) from `src` to `dst`: every version, then the aliases.
+
+    With `ref` (``lmo@production``) only that one version is copied, with the aliases that point at it
+    (what a serving image or a bucket for replicas needs).
 
     Raises:
         ModelStoreError: a version number is taken in `dst` by a different version;
             Corrupt: a source file does not match its manifest (nothing of that version is written).
     """
     report = CopyReport()
-    for name in models if models is not None else src.list_models():
+    only = src.resolve(ref) if ref is not None else None
+    names = [only.name] if only is not None else models if models is not None else src.list_models()
+    for name in names:
         report.copied[name], report.skipped[name] = [], []
-        for version in src.list_versions(name):
+        for version in [only.version] if only is not None else src.list_versions(name):
             resolved = src.resolve(f"{name}@{version}")
             manifest = src.read_manifest(resolved)
             if _same_manifest(dst, name, version, manifest):
@@ -57,7 +62,7 @@ def copy_store(src: ModelStore, dst: ModelStore, models: list[str] | None = None
             dst.import_version(name, version, canonical_json(manifest), files)
             report.copied[name].append(version)
             report.bytes += sum(len(d) for d in files.values()) + len(canonical_json(manifest))
-        report.aliases[name] = src.aliases(name)
+        report.aliases[name] = {a: v for a, v in src.aliases(name).items() if only is None or v == only.version}
         current = dst.aliases(name)
         for alias, version in report.aliases[name].items():
             if current.get(alias) != version:

@@ -47,7 +47,7 @@ def _code(exc: Exception) -> str:
 
 
 class S3Backend:
-    """Objects under ``s3://bucket/prefix``. The bucket must exist (the store never creates one).
+    """Objects under ``s3://bucket/prefix``. The bucket must exist (only `create_bucket` makes one).
 
     Args:
         root: ``s3://bucket/prefix``.
@@ -65,6 +65,17 @@ class S3Backend:
             # Adaptive retries ride out a busy MinIO; boto3 reads endpoint and credentials itself.
             client = boto3.client("s3", config=Config(retries={"max_attempts": 5, "mode": "adaptive"}))
         self.client = client
+
+    def create_bucket(self) -> bool:
+        """Create the bucket when it does not exist (for a fresh MinIO); True when it was created."""
+        try:
+            self.client.head_bucket(Bucket=self.bucket)
+            return False
+        except client_errors() as exc:
+            if _code(exc) not in _MISSING and _code(exc) != "NoSuchBucket":
+                raise StorageUnavailable(f"s3://{self.bucket}: {exc}") from None
+        self._call("create_bucket", "", Bucket=self.bucket)
+        return True
 
     def describe(self) -> str:
         return f"s3://{self.bucket}/{self.prefix}".rstrip("/")
