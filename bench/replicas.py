@@ -6,7 +6,7 @@ replicas following ``lmo@production`` in it (each with its own verified local ca
 round-robin load balancer that, like Envoy in the compose `scale` profile, sends requests only to
 replicas whose GET /readyz answered 200 at its last check. C client threads post one rendered frame
 (one object with its detection box) through the balancer in a loop. After `--before` seconds a new
-version (the same networks, republished) is published and `production` moved to it; the bench
+version (the same networks, republished) is published, then `production` moved to it; the bench
 records when each replica starts answering with it (polling each one's /v1/model) and keeps the
 load on for `--after` seconds after the last one switched.
 
@@ -155,7 +155,7 @@ def _seed_bucket(s3_url: str, root: str) -> str:
 
 
 def _republish(root: str) -> int:
-    """Publish the production version's files again as a new version and move production to it."""
+    """Publish the production version's files again as a new version (not promoted yet)."""
     from model_store import STORE_KEYS, ModelStore
 
     store = ModelStore(root)
@@ -163,9 +163,7 @@ def _republish(root: str) -> int:
     manifest = store.read_manifest(current)
     files = {name: store.read_bytes(current, name) for name in manifest["files"]}
     extra = {k: v for k, v in manifest.items() if k not in STORE_KEYS}
-    version = store.publish("lmo", files, {**extra, "republished_by": "bench/replicas.py"})
-    store.promote("lmo", version, "production")
-    return version
+    return store.publish("lmo", files, {**extra, "republished_by": "bench/replicas.py"})
 
 
 def _request_parts() -> dict:
@@ -189,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--poll-s", type=float, default=2.0, help="the replicas' POSE_RELOAD_POLL_S")
     parser.add_argument("--before", type=float, default=5.0, help="seconds of load before the alias moves")
     parser.add_argument("--after", type=float, default=5.0, help="seconds of load after the last replica switched")
+    parser.add_argument("--logs", type=Path, help="write each replica's JSON log (level info) to DIR/replica-<i>.log")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     if not (1 <= args.replicas <= 8 and 1 <= args.clients <= 16 and args.poll_s > 0):
@@ -213,11 +212,15 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(args.replicas):
             port = _free_port()
             replica_env = {**env, "POSE_MODEL_CACHE": str(work / f"cache-{i}")}
+            log = subprocess.DEVNULL
+            if args.logs:
+                args.logs.mkdir(parents=True, exist_ok=True)
+                log = open(args.logs / f"replica-{i}.log", "w")  # noqa: SIM115 - closed with the process
             procs.append(subprocess.Popen(
                 [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(port), "--model-store", root,
                  "--model", "lmo@production", "--device", "cpu", "--reload-poll-s", str(args.poll_s),
-                 "--cpu-threads", "1", "--solve-workers", "1", "--log-level", "warning"],
-                cwd=REPO, env=replica_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                 "--cpu-threads", "1", "--solve-workers", "1", "--log-level", "info" if args.logs else "warning"],
+                cwd=REPO, env=replica_env, stdout=log, stderr=log))
             urls.append(f"http://127.0.0.1:{port}")
         for url, proc in zip(urls, procs[1:]):
             _wait(lambda url=url: httpx.get(f"{url}/readyz", timeout=2).status_code == 200, 300, f"{url} ready", proc)
@@ -247,8 +250,11 @@ def main(argv: list[str] | None = None) -> int:
         for thread in threads:
             thread.start()
         time.sleep(args.before)
-        moved_at = time.perf_counter()
         new_version = _republish(root)
+        from model_store import ModelStore
+
+        moved_at = time.perf_counter()  # switch times count from the alias move, not the upload
+        ModelStore(root).promote("lmo", new_version, "production", verify=False)
         switched: dict[str, float] = {}
         deadline = moved_at + 60 + 4 * args.poll_s
         with httpx.Client(timeout=5) as http:
