@@ -1,5 +1,5 @@
 # syntax=docker/dockerfile:1.7
-# Image of the pose service (`python -m service`), with the bundled model store at /models.
+# Image of the pose service (`python -m service`), with the served version of the bundled store at /models.
 #
 # Build from the repository root:
 #   GPU (default): docker build -f docker/service.Dockerfile -t fcgf6d/pose-service:gpu .
@@ -46,6 +46,13 @@ COPY service /src/service
 RUN --mount=type=cache,target=/root/.cache/pip \
     pip install -c /tmp/constraints.txt '/src[s3]'
 
+# The image holds only the version it serves: copy that one (and the aliases pointing at it) out of
+# the bundled store, verifying every file; the runtime stage takes the picked store alone.
+ARG SERVED_MODEL=lmo@production
+COPY model_store/bundled /tmp/bundled
+RUN python -m model_store copy /tmp/bundled /picked/model_store/bundled --ref "${SERVED_MODEL}" \
+    && rm -rf /tmp/bundled
+
 # ---------------------------------------------------------------------------------------------
 FROM ${BASE_IMAGE} AS runtime
 ENV DEBIAN_FRONTEND=noninteractive
@@ -60,8 +67,8 @@ RUN apt-get update \
 COPY --from=builder /opt/venv /opt/venv
 # Fails the build here, not at start-up, when a shared library is missing from this stage.
 RUN /opt/venv/bin/python -c "import torch, open3d, fcgf6d, model_store, service.app; print('torch', torch.__version__, 'open3d', open3d.__version__)"
-# The bundled model store; a volume mounted at /models replaces it.
-COPY --chown=pose:pose model_store/bundled /models
+# The served version of the bundled model store; a volume mounted at /models replaces it.
+COPY --from=builder --chown=pose:pose /picked/model_store/bundled /models
 
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
