@@ -272,3 +272,26 @@ def test_cli_on_an_s3_root(tmp_path: Path, root: str) -> None:
     out = _cli("--root", "s3://no-such-bucket/p", "list")
     assert out.returncode == 1 and len(out.stderr.splitlines()) == 1 and out.stderr.startswith("error: ")
 
+    # What the compose job models-upload runs: one version into a bucket that does not exist yet.
+    folder.publish("pose", _files("b"), {})
+    fresh = f"s3://fresh-{uuid.uuid4().hex[:8]}/store"
+    out = _cli("--json", "copy", str(tmp_path / "src"), fresh, "--ref", "pose@production", "--create-bucket")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["copied"] == {"pose": [1]}
+    assert ModelStore(fresh).list_versions("pose") == [1] and ModelStore(fresh).aliases("pose") == {"production": 1}
+    again = json.loads(_cli("--json", "copy", str(tmp_path / "src"), fresh, "--ref", "pose@production", "--create-bucket").stdout)
+    assert again["copied"] == {"pose": []} and again["skipped"] == {"pose": [1]}
+    out = _cli("copy", str(tmp_path / "src"), str(tmp_path / "dst"), "--create-bucket")
+    assert out.returncode == 1 and "needs an s3:// destination" in out.stderr
+
+
+def test_copy_of_the_bundled_production_version_verifies(root: str) -> None:
+    """The real 35 MB production version, folder -> bucket -> served by the object store."""
+    bundled = ModelStore(REPO / "model_store" / "bundled")
+    production = bundled.resolve("lmo@production")
+    report = copy_store(bundled, ModelStore(root), ref="lmo@production")
+    assert report.copied == {"lmo": [production.version]} and report.aliases["lmo"]["production"] == production.version
+    bucket = ModelStore(root)
+    assert bucket.verify("lmo@production") == bundled.verify(production)
+    assert bucket.list_versions("lmo") == [production.version]
+
