@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 from .backend import KeyInfo, LocalBackend, StorageBackend, is_s3_uri
 from .errors import Corrupt, InvalidFileName, ModelStoreError, NotFound
+from .fsio import sha256_file
 from .layout import ALIASES_NAME, TMP_PREFIX, VERSIONS_DIR, GcReport, Ref, ResolvedVersion
 from .manifest import build_manifest, check_content, parse_manifest
 from .names import LATEST, MANIFEST_NAME, check_alias, check_file_name, check_model_name, is_version_dir_name, parse_ref
@@ -292,8 +293,6 @@ class ObjectStore(ModelStore):
                 spool.write(path.read_bytes())
                 spool.flush()
                 return self._upload(key, Path(spool.name))
-        from .fsio import sha256_file
-
         digest, size = sha256_file(path)
         self.backend.upload_file(key, path)
         return {"sha256": digest, "size": size}

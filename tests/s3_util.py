@@ -1,13 +1,14 @@
 """A real S3 server for the tests: moto's standalone server on 127.0.0.1 (a free port), one per process.
 
-`s3_server` (import it into a test module) starts it once, creates the bucket `BUCKET` and points the
-usual AWS variables at it (``AWS_ENDPOINT_URL``, dummy credentials, a region) for the session, so that
+`start_server` starts it once and creates the bucket `BUCKET`; `s3_environment` also points the
+usual AWS variables at it (``AWS_ENDPOINT_URL``, dummy credentials, a region) for a block, so that
 code under test, and processes it starts, find it the way they would find MinIO or AWS S3.
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -51,8 +52,9 @@ def start_server() -> S3Server:
     return _server
 
 
-@pytest.fixture(scope="session")
-def s3_server() -> Iterator[S3Server]:
+@contextlib.contextmanager
+def s3_environment() -> Iterator[S3Server]:
+    """The server, with the AWS variables pointing at it until the block ends (a test module's fixture)."""
     server = start_server()
     with pytest.MonkeyPatch.context() as patch:
         for key, value in {**_ENV, "AWS_ENDPOINT_URL": server.url}.items():
@@ -62,4 +64,4 @@ def s3_server() -> Iterator[S3Server]:
         yield server
 
 
-__all__ = ["BUCKET", "S3Server", "s3_server", "start_server"]
+__all__ = ["BUCKET", "S3Server", "s3_environment", "start_server"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import threading
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -14,8 +15,14 @@ import pytest
 
 from model_store import Corrupt, ModelStore
 from model_store.backend import parse_s3_uri
-from s3_util import BUCKET, S3Server, s3_server  # noqa: F401 - the fixture
+from s3_util import BUCKET, S3Server, s3_environment
 from service.model_cache import cache_store, localize
+
+
+@pytest.fixture(scope="module")
+def s3_server() -> Iterator[S3Server]:
+    with s3_environment() as server:
+        yield server
 
 
 @pytest.fixture()

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -21,13 +22,19 @@ from model_store import Corrupt, ModelStore, ModelStoreError, NotFound, StorageU
 from model_store.backend import LocalBackend, parse_s3_uri
 from model_store.copy import copy_store
 from model_store.objstore import CLAIM_NAME, ObjectStore
-from s3_util import BUCKET, S3Server, s3_server  # noqa: F401 - the fixture
+from s3_util import BUCKET, S3Server, s3_environment
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _files(tag: str, size: int = 2048) -> dict[str, bytes]:
     return {"weights.bin": (tag.encode() * size)[:size], "objects.json": json.dumps([{"tag": tag}]).encode()}
+
+
+@pytest.fixture(scope="module")
+def s3_server() -> Iterator[S3Server]:
+    with s3_environment() as server:
+        yield server
 
 
 @pytest.fixture()
