@@ -170,3 +170,24 @@ def check_files(version_dir: Path, files: Mapping[str, Mapping[str, Any]]) -> di
         elif sha256_file(path)[0] != spec["sha256"]:
             problems[file_name] = "sha256 does not match the manifest (content changed)"
     return problems
+
+
+def check_import(name: str, version: int, manifest_bytes: bytes, files: Mapping[str, bytes]) -> dict[str, Any]:
+    """Check a whole version given as bytes (what `import_version` writes); return its manifest.
+
+    Raises:
+        Corrupt: the manifest is not `name@version`'s, a file is missing or unlisted, or one does
+            not match its size and sha256. UnsupportedFormat: written by a newer store.
+    """
+    ref = f"{name}@{version}"
+    manifest = parse_manifest(manifest_bytes, ref, name, version)
+    listed = manifest["files"]
+    problems = {n: "missing" for n in set(listed) - set(files)}
+    problems.update({n: "unlisted file (not in the manifest)" for n in set(files) - set(listed)})
+    for file_name in set(files) & set(listed):
+        problem = check_content(files[file_name], listed[file_name])
+        if problem:
+            problems[file_name] = problem
+    if problems:
+        raise Corrupt(ref, problems)
+    return manifest

@@ -32,7 +32,7 @@ from .backend import KeyInfo, LocalBackend, StorageBackend, is_s3_uri
 from .errors import Corrupt, InvalidFileName, ModelStoreError, NotFound
 from .fsio import sha256_file
 from .layout import ALIASES_NAME, TMP_PREFIX, VERSIONS_DIR, GcReport, Ref, ResolvedVersion
-from .manifest import build_manifest, check_content, parse_manifest
+from .manifest import build_manifest, check_content, check_import, parse_manifest
 from .names import LATEST, MANIFEST_NAME, check_alias, check_file_name, check_model_name, is_version_dir_name, parse_ref
 from .staging import STALE_TMP_S, FileSource, collect_files
 from .store import ModelStore
@@ -303,16 +303,9 @@ class ObjectStore(ModelStore):
         Raises:
             Corrupt: the manifest or a file does not match. ModelStoreError: the number is taken.
         """
-        ref = f"{name}@{version}"
-        manifest = parse_manifest(manifest_bytes, ref, name, version)
-        if set(files) != set(manifest["files"]):
-            raise Corrupt(ref, {n: "missing or unlisted" for n in set(files) ^ set(manifest["files"])})
-        for file_name, data in files.items():
-            problem = check_content(data, manifest["files"][file_name])
-            if problem:
-                raise Corrupt(ref, {file_name: problem})
+        check_import(name, version, manifest_bytes, files)
         if not self._claim(name, version, uuid.uuid4().hex):
-            raise ModelStoreError(f"{ref} is taken in {self.root}")
+            raise ModelStoreError(f"{name}@{version} is taken in {self.root}")
         target = self._version_key(name, version)
         for file_name, data in files.items():
             self.backend.write_bytes(f"{target}/{file_name}", data)

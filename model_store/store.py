@@ -21,7 +21,7 @@ from .backend import is_s3_uri
 from .errors import Corrupt, InvalidFileName, ModelStoreError, NotFound
 from .layout import ALIASES_NAME, LOCK_NAME, TMP_PREFIX, TRASH_PREFIX, VERSIONS_DIR
 from .layout import GcReport, Ref, ResolvedVersion, default_root, read_aliases, version_numbers
-from .manifest import build_manifest, check_content, check_files, parse_manifest
+from .manifest import build_manifest, check_content, check_files, check_import, parse_manifest
 from .names import LATEST, MANIFEST_NAME, check_alias, check_file_name, check_model_name, parse_ref
 from .staging import STALE_TMP_S, FileSource, clean_leftovers, collect_files, stage_files
 
@@ -323,36 +323,28 @@ class ModelStore:
     def import_version(self, name: str, version: int, manifest_bytes: bytes, files: Mapping[str, bytes]) -> None:
         """Write version `version` with exactly this manifest (``copy`` between stores keeps numbers).
 
-        The files are checked against the manifest while they are staged; the folder is then renamed
-        into ``versions/<version>`` under the model lock, which fails when that number is taken.
+        The files are checked against the manifest, staged, and the folder renamed into
+        ``versions/<version>`` under the model lock, which fails when that number is taken.
 
         Raises:
             Corrupt: the manifest or a file does not match it. ModelStoreError: the number is taken.
         """
         check_model_name(name)
-        ref = f"{name}@{version}"
-        manifest = parse_manifest(manifest_bytes, ref, name, version)
-        if set(files) != set(manifest["files"]):
-            raise Corrupt(ref, {n: "missing or unlisted" for n in set(files) ^ set(manifest["files"])})
+        check_import(name, version, manifest_bytes, files)
         model_dir = self._model_dir(name, must_exist=False)
         versions_dir = model_dir / VERSIONS_DIR
         versions_dir.mkdir(parents=True, exist_ok=True)
         tmp = model_dir / f"{TMP_PREFIX}{uuid.uuid4().hex}"
         tmp.mkdir()
         try:
-            specs = stage_files(tmp, collect_files(dict(files)))
-            for file_name, spec in specs.items():
-                if spec != manifest["files"][file_name]:
-                    raise Corrupt(ref, {file_name: "size or sha256 does not match the manifest"})
-            fsio.write_new_file(tmp / MANIFEST_NAME, manifest_bytes)
-            os.chmod(tmp / MANIFEST_NAME, fsio.READ_ONLY_FILE)
+            stage_files(tmp, [*files.items(), (MANIFEST_NAME, manifest_bytes)])
             fsio.fsync_dir(tmp)
             with self._lock(model_dir):
                 try:
                     os.rename(tmp, versions_dir / str(version))
                 except OSError as exc:
                     if fsio.is_rename_collision(exc):
-                        raise ModelStoreError(f"{ref} is taken in {self.root}") from None
+                        raise ModelStoreError(f"{name}@{version} is taken in {self.root}") from None
                     raise
         except BaseException:
             if tmp.exists():

@@ -302,3 +302,24 @@ def test_copy_of_the_bundled_production_version_verifies(root: str) -> None:
     assert bucket.verify("lmo@production") == bundled.verify(production)
     assert bucket.list_versions("lmo") == [production.version]
 
+
+
+@pytest.mark.parametrize("kind", ["folder", "bucket"])
+def test_import_version_refuses_what_does_not_match_and_taken_numbers(kind: str, tmp_path: Path, root: str) -> None:
+    from model_store.manifest import canonical_json
+
+    src = ModelStore(tmp_path / "src")
+    src.publish("pose", _files("a"), {})
+    manifest = canonical_json(src.read_manifest("pose@1"))
+    files = {name: src.read_bytes("pose@1", name) for name in ("weights.bin", "objects.json")}
+    dst = ModelStore(tmp_path / "dst") if kind == "folder" else ModelStore(root)
+    with pytest.raises(Corrupt) as info:
+        dst.import_version("pose", 1, manifest, {**files, "weights.bin": files["weights.bin"][:-1]})
+    assert info.value.files == ["weights.bin"]
+    with pytest.raises(Corrupt, match="manifest.json"):
+        dst.import_version("pose", 2, manifest, files)  # the manifest of another number
+    assert dst.list_models() == []
+    dst.import_version("pose", 1, manifest, files)
+    assert dst.verify("pose@1") == src.verify("pose@1")
+    with pytest.raises(ModelStoreError, match="taken"):
+        dst.import_version("pose", 1, manifest, files)
