@@ -1,6 +1,6 @@
 """CLI: render a synthetic BOP split.
 
-    python -m training.synth --models /work/shared/data/lmo/models --out data/synth_lmo \\
+    python -m training.synth --models data/lmo/models --out data/synth_lmo \\
         --scenes 20 --frames-per-scene 25 --seed 0 [--objects 1,5,6] [--workers 2]
 """
 
