@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 from .backend import KeyInfo, LocalBackend, StorageBackend, is_s3_uri
 from .errors import Corrupt, InvalidFileName, ModelStoreError, NotFound
 from .fsio import sha256_file
-from .layout import ALIASES_NAME, TMP_PREFIX, VERSIONS_DIR, GcReport, Ref, ResolvedVersion
+from .layout import ALIASES_NAME, TMP_PREFIX, VERSIONS_DIR, GcReport, Ref, ResolvedVersion, default_root
 from .manifest import build_manifest, check_content, check_import, parse_manifest
 from .names import LATEST, MANIFEST_NAME, check_alias, check_file_name, check_model_name, is_version_dir_name, parse_ref
 from .staging import STALE_TMP_S, FileSource, collect_files
@@ -68,23 +68,24 @@ class ObjectStore(ModelStore):
     """`ModelStore` API on a `StorageBackend`; ``ModelStore("s3://bucket/prefix")`` returns one.
 
     Args:
-        root: ``s3://bucket/prefix``, or a `StorageBackend` (e.g. `LocalBackend` for a folder).
+        root: ``s3://bucket/prefix``, a `StorageBackend` (e.g. `LocalBackend`), or a folder (its
+            `LocalBackend`); `default_root()` when None.
         lock_timeout_s: unused (no locks: writers coordinate by conditional writes); kept for the API.
     """
 
     def __init__(self, root: str | os.PathLike[str] | StorageBackend | None = None, *, lock_timeout_s: float = 30.0) -> None:
         if lock_timeout_s <= 0:
             raise ValueError(f"lock_timeout_s must be > 0, got {lock_timeout_s}")
+        if root is None:
+            root = default_root()
         if isinstance(root, StorageBackend):
             self.backend: StorageBackend = root
         elif is_s3_uri(root):
             from .s3 import S3Backend
 
             self.backend = S3Backend(root)  # type: ignore[arg-type]
-        elif root is not None:
-            self.backend = LocalBackend(root)
         else:
-            raise ValueError("ObjectStore needs a root: s3://bucket/prefix or a StorageBackend")
+            self.backend = LocalBackend(root)
         self.root = self.backend.describe()  # type: ignore[assignment]
         self.lock_timeout_s = lock_timeout_s
 

@@ -59,6 +59,9 @@ def test_root_picks_the_backend(root: str, tmp_path: Path) -> None:
     assert type(ModelStore(root)) is ObjectStore and ModelStore(root).root == root
     assert type(ModelStore(Path(root))) is ObjectStore  # a Path collapses "s3://" to "s3:/"
     assert type(ModelStore(tmp_path)) is ModelStore
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("POSE_MODEL_STORE", root)
+        assert type(ModelStore()) is ObjectStore and ModelStore().root == root
     with pytest.raises(ValueError, match="invalid S3 store root"):
         ModelStore("s3://x")
 
