@@ -9,6 +9,7 @@ and `objects.json` (catalogue). This module turns those tensors plus the manifes
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -32,6 +33,7 @@ __all__ = [
 ]
 
 FORMAT_VERSION = 1
+_ID_TEXT = re.compile(r"-?[0-9]{1,18}")  # an object id written as text (fits int64)
 CHECKPOINT_FILES = ("scene_net.safetensors", "object_net.safetensors", "objects.safetensors", "objects.json")
 
 
@@ -102,11 +104,13 @@ class ModelBundle:
 
     def object_by_ref(self, ref: int | str) -> ObjectEntry:
         """Look an object up by id or name; KeyError with the known ids otherwise."""
-        if isinstance(ref, str) and not ref.lstrip("-").isdigit():
+        # ASCII digits only, bounded: "²".isdigit() is True but int("²") fails, and int() of a
+        # 5000-digit string raises ValueError; both are unknown names, not server errors.
+        if isinstance(ref, str) and not _ID_TEXT.fullmatch(ref):
             for entry in self.objects.values():
                 if entry.name == ref:
                     return entry
-            raise KeyError(f"unknown object name {ref!r}; known: {sorted(e.name for e in self.objects.values())}")
+            raise KeyError(f"unknown object name {ref[:64]!r}; known: {sorted(e.name for e in self.objects.values())}")
         key = int(ref)
         if key not in self.objects:
             raise KeyError(f"unknown object id {key}; known: {sorted(self.objects)}")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -20,6 +20,7 @@ from fcgf6d.crops import crops_of, cut_crop, in_box_region
 from fcgf6d.estimator_config import EstimatorConfig
 from fcgf6d.features import compute_features
 from fcgf6d.frames import (
+    Cancelled,
     Detection,
     EstimateResult,
     Frame,
@@ -172,6 +173,7 @@ class PoseEstimator:
         max_instances: int = 1,
         min_confidence: float = 0.0,
         refine: bool = False,
+        should_stop: Callable[[], bool] | None = None,
     ) -> tuple[list[PoseResult], list[int], dict[str, float]]:
         """Poses for the requested objects (all when None) in one prepared frame.
 
@@ -183,6 +185,8 @@ class PoseEstimator:
                 supporting scene points are removed and the search repeats.
             min_confidence: poses below it are dropped and stop the instance search.
             refine: point-to-plane ICP on the full-resolution depth after RANSAC.
+            should_stop: checked before each object's search; when it returns True the solve
+                raises `Cancelled` (a caller that gave up frees its thread within one object).
         Returns:
             (poses sorted by object id then instance, ids not found, stage timings in ms).
         """
@@ -208,6 +212,8 @@ class PoseEstimator:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
 
         def solve_one(entry: ObjectEntry) -> tuple[list[PoseResult], dict[str, float]]:
+            if should_stop is not None and should_stop():
+                raise Cancelled(f"solve stopped before object {entry.id}")
             own = dict.fromkeys(_SOLVE_STAGES, 0.0)
             return self._solve_object(scene, scene_feats, entry, boxes.get(entry.id), max_instances, min_confidence, refine, own), own
 

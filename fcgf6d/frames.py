@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 __all__ = [
+    "Cancelled",
     "Detection",
     "EstimateResult",
     "Frame",
@@ -18,6 +19,11 @@ __all__ = [
     "SceneFeatures",
     "points_in_boxes",
 ]
+
+
+class Cancelled(Exception):
+    """Raised by `PoseEstimator.solve` when its `should_stop` callback says the caller gave up
+    (the request timed out or its client left): the remaining objects are not searched."""
 
 
 @dataclass(frozen=True)

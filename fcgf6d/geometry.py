@@ -222,10 +222,14 @@ def voxelize(
     low = coords_all.min(axis=0)
     shifted = coords_all - low
     dims = shifted.max(axis=0) + 1
-    keys = (shifted[:, 0] * dims[1] + shifted[:, 1]) * dims[2] + shifted[:, 2]
-    unique_keys, inverse = np.unique(keys, return_inverse=True)
-    inverse = inverse.reshape(-1).astype(np.int64)
-    coords = np.stack(np.unravel_index(unique_keys, tuple(int(d) for d in dims)), axis=1) + low
+    if int(dims[0]) * int(dims[1]) * int(dims[2]) < 2**62:  # Python ints: the product cannot overflow
+        keys = (shifted[:, 0] * dims[1] + shifted[:, 1]) * dims[2] + shifted[:, 2]
+        unique_keys, inverse = np.unique(keys, return_inverse=True)
+        inverse = inverse.reshape(-1).astype(np.int64)
+        coords = np.stack(np.unravel_index(unique_keys, tuple(int(d) for d in dims)), axis=1) + low
+    else:  # a huge extent (e.g. a focal length of 0.001 px): packed keys would overflow int64
+        coords, inverse = np.unique(coords_all, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1).astype(np.int64)
     m = coords.shape[0]
     if mode == "first":
         order = np.arange(n)

@@ -21,17 +21,10 @@ def serve(settings: Settings) -> None:
     from service.logging import configure_logging
 
     configure_logging(settings.log_level, settings.log_format)
+    from service.server import uvicorn_config
+
     app = create_app(settings)
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_config=None,
-        access_log=False,
-        log_level=settings.log_level,
-        timeout_graceful_shutdown=settings.shutdown_grace_s,
-        lifespan="on",
-    )
+    uvicorn.Server(uvicorn_config(app, settings)).run()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import threading
 from collections.abc import AsyncIterator
 
 import numpy as np
@@ -22,8 +23,10 @@ from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
+from fcgf6d.frames import Cancelled
 from model_store import ModelStore
 from service import __version__
+from service.admin import AdminGuard
 from service.decode import decode_estimate
 from service.engine import Engine, EstimateOutcome
 from service.errors import ApiError, error_body, overloaded
@@ -31,7 +34,7 @@ from service.loader import LoadedModel, resolve_device
 from service.logging import log_fields
 from service.metrics import CONTENT_TYPE_LATEST, ServiceMetrics
 from service.middleware import BodyLimitMiddleware, RequestContextMiddleware
-from service.multipart import is_multipart, read_multipart
+from service.multipart import FormPart, is_multipart, read_multipart, timed_chunks
 from service.reloader import Reloader
 from service.schemas import (
     ErrorResponse,
@@ -48,13 +51,14 @@ from service.schemas import (
     ReloadResponse,
     Timings,
 )
-from service.settings import Settings
+from service.settings import Settings, admin_token
 
 __all__ = ["create_app"]
 
 log = logging.getLogger("service.app")
 
-ERRORS = {status: {"model": ErrorResponse} for status in (400, 413, 415, 422, 503)}
+ERRORS = {status: {"model": ErrorResponse} for status in (400, 408, 413, 415, 422, 503)}
+ADMIN_ERRORS = {status: {"model": ErrorResponse} for status in (401, 403, 415)}
 ESTIMATE_BODY = {
     "requestBody": {
         "required": True,
@@ -116,6 +120,7 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
     metrics = ServiceMetrics()
     engine = Engine(settings, metrics)
     device = resolve_device(settings.device)  # fail at start, not at the first request
+    admin = AdminGuard(admin_token(settings))  # an unreadable token file fails at start too
     reloader = Reloader(store, settings, engine, device)
 
     @contextlib.asynccontextmanager
@@ -238,9 +243,11 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             id=entry.id, name=entry.name, diameter_mm=entry.diameter_mm, points_mm=np.round(points[index], 2).tolist()
         )
 
-    @app.post("/v1/reload", response_model=ReloadResponse, tags=["model"])
-    async def reload() -> ReloadResponse:
-        """Check the model store now (also retries a refused version once)."""
+    @app.post("/v1/reload", response_model=ReloadResponse, responses=ADMIN_ERRORS, tags=["model"])
+    async def reload(request: Request) -> ReloadResponse:
+        """Check the model store now (also retries a refused version once). Admin: needs
+        `Authorization: Bearer <POSE_ADMIN_TOKEN>`; 403 when no token is configured."""
+        admin.check(request)
         outcome = await reloader.check(force=True)
         model = engine.model
         return ReloadResponse(
@@ -264,28 +271,55 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
         if engine.model is None:
             metrics.rejected.labels(reason="not_ready").inc()
             engine.require_model()
-        with engine.admit():
+        # The body is read in an upload slot, before admission: a slow uploader holds a socket
+        # and an upload slot (bounded, timed per chunk), never one of the `queue_size` workers.
+        with engine.upload_slot():
             try:
-                return await asyncio.wait_for(_answer(request, content_type), settings.request_timeout_s)
+                chunks = timed_chunks(request.stream(), settings.body_chunk_timeout_s, settings.upload_timeout_s)
+                parts = await read_multipart(chunks, content_type)
+            except ClientDisconnect:
+                raise ApiError(400, "client_disconnected", "the client closed the connection before sending the whole body") from None
+        with engine.admit():
+            cancel = threading.Event()  # set when this request is given up: its work stops
+            watcher = asyncio.create_task(_watch_disconnect(request, cancel), name="pose-disconnect")
+            try:
+                return await asyncio.wait_for(_answer(parts, cancel), settings.request_timeout_s)
             except asyncio.TimeoutError:
                 metrics.rejected.labels(reason="request_timeout").inc()
                 raise overloaded(
                     f"the request did not finish within {settings.request_timeout_s} s (server busy); retry later",
-                    settings.retry_after_s,
+                    engine.retry_after_s(),
                     code="request_timeout",
                 ) from None
+            except Cancelled:  # the client left; nobody reads this answer
+                raise ApiError(400, "client_disconnected", "the client closed the connection before the answer") from None
+            finally:
+                cancel.set()
+                watcher.cancel()
 
-    async def _answer(request: Request, content_type: str) -> EstimateResponse:
-        try:
-            parts = await read_multipart(request.stream(), content_type)
-        except ClientDisconnect:
-            raise ApiError(400, "client_disconnected", "the client closed the connection before sending the whole body") from None
+    async def _watch_disconnect(request: Request, cancel: threading.Event) -> None:
+        """Set `cancel` when the client closes the connection (the body is read already, so the
+        next ASGI message is http.disconnect, sent when the socket closes)."""
+        while not cancel.is_set():
+            message = await request.receive()
+            if message["type"] == "http.disconnect":
+                cancel.set()
+                return
+
+    async def _answer(parts: dict[str, FormPart], cancel: threading.Event) -> EstimateResponse:
         loop = asyncio.get_running_loop()
         received = loop.time()
+        model = engine.require_model()
         decoded = await engine.run_cpu(
-            decode_estimate, parts, max_image_pixels=settings.max_image_pixels, max_instances_cap=settings.max_instances
+            decode_estimate,
+            parts,
+            max_image_pixels=settings.max_image_pixels,
+            max_instances_cap=settings.max_instances,
+            max_detections=settings.max_detections,
+            max_request_cost=settings.max_request_cost,
+            catalogue_size=len(model.bundle.objects),
         )
-        outcome = await engine.estimate(decoded)
+        outcome = await engine.estimate(decoded, cancel)
         poses, not_found = _poses(outcome)
         timings = {"decode": decoded.decode_ms, **outcome.timings_ms}
         if not decoded.refine:

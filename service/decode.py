@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -21,14 +22,21 @@ from fcgf6d.bundle import ModelBundle
 from fcgf6d.estimator import Detection, Frame
 from fcgf6d.geometry import intrinsics_matrix
 from service.errors import ApiError
-from service.imaging import decode_depth, decode_rgb
+from service.imaging import decode_depth, decode_rgb, read_header
 from service.multipart import FormPart
 
-__all__ = ["EstimateInput", "ObjectRef", "decode_estimate", "resolve_detections", "resolve_objects"]
+__all__ = ["EstimateInput", "ObjectRef", "decode_estimate", "request_cost", "resolve_detections", "resolve_objects"]
 
 ObjectRef = int | str
 REQUIRED_PARTS = ("rgb", "depth", "intrinsics")
-MAX_DETECTIONS = 256
+# Bounds that keep validation linear and cheap whatever the client sends (issue 21).
+MAX_OBJECT_REFS = 1024  # entries of the objects list before de-duplication
+MAX_ID = 2**31 - 1  # object ids are small integers; bigger ones are refused, not hashed as bignums
+MAX_NAME_CHARS = 128
+MIN_FOCAL_PX, MAX_FOCAL_PX, MAX_CENTRE_PX = 1.0, 1e6, 1e6  # below 1 px the field of view is ~180 degrees
+TEXT_PART_BYTES = {"intrinsics": 4096, "objects": 64 * 1024, "detections": 64 * 1024}
+SCALAR_PART_BYTES = 256  # depth_scale, max_instances, min_confidence, refine
+_ID_TEXT = re.compile(r"-?[0-9]{1,10}")  # ASCII digits: "²".isdigit() is True but int("²") fails
 
 
 @dataclass(frozen=True)
@@ -59,6 +67,9 @@ class EstimateInput:
 
 
 def _text(part: FormPart) -> str:
+    limit = TEXT_PART_BYTES.get(part.name, SCALAR_PART_BYTES)
+    if len(part.data) > limit:
+        raise ApiError(413, "part_too_large", f"part {part.name!r} is {len(part.data)} bytes; at most {limit} are accepted")
     try:
         return part.data.decode("utf-8").strip()
     except UnicodeDecodeError:
@@ -69,12 +80,19 @@ def _json(part: FormPart, code: str, expected: str) -> Any:
     text = _text(part)
     try:
         return json.loads(text)
-    except ValueError as exc:
+    except ValueError as exc:  # also int strings past Python's 4300-digit limit
         raise ApiError(400, code, f"{part.name} must be JSON ({expected}); {exc}") from None
+    except RecursionError:  # e.g. "[" * 100000: json recurses once per nesting level
+        raise ApiError(400, code, f"{part.name} is nested too deeply; expected {expected}") from None
 
 
 def _finite_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a float (JSON allows 4300 digits)
+        return False
 
 
 def parse_intrinsics(part: FormPart) -> np.ndarray:
@@ -99,8 +117,14 @@ def parse_intrinsics(part: FormPart) -> np.ndarray:
         if bad:
             raise ApiError(400, "invalid_intrinsics", f"intrinsics {bad} must be finite numbers")
         matrix = intrinsics_matrix(value["fx"], value["fy"], value["cx"], value["cy"])
-    if matrix[0, 0] <= 0 or matrix[1, 1] <= 0:
-        raise ApiError(400, "invalid_intrinsics", f"focal lengths must be positive, got fx={matrix[0, 0]}, fy={matrix[1, 1]}")
+    fx, fy, cx, cy = matrix[0, 0], matrix[1, 1], matrix[0, 2], matrix[1, 2]
+    if not (MIN_FOCAL_PX <= fx <= MAX_FOCAL_PX and MIN_FOCAL_PX <= fy <= MAX_FOCAL_PX):
+        raise ApiError(
+            400, "invalid_intrinsics",
+            f"focal lengths must be in [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] pixels, got fx={fx}, fy={fy}",
+        )
+    if abs(cx) > MAX_CENTRE_PX or abs(cy) > MAX_CENTRE_PX:
+        raise ApiError(400, "invalid_intrinsics", f"the principal point must be within {MAX_CENTRE_PX:g} pixels, got cx={cx}, cy={cy}")
     return matrix
 
 
@@ -148,40 +172,62 @@ def parse_refine(part: FormPart) -> bool:
 
 
 def _object_ref(value: Any) -> ObjectRef | None:
+    """An id (int, or ASCII digits as text) or a name; None for anything else, ids beyond
+    `MAX_ID` and names longer than `MAX_NAME_CHARS`."""
     if isinstance(value, bool):
         return None
     if isinstance(value, int):
-        return value
+        return value if abs(value) <= MAX_ID else None
     if isinstance(value, str) and value.strip():
         text = value.strip()
-        return int(text) if text.lstrip("-").isdigit() else text
+        if _ID_TEXT.fullmatch(text):
+            number = int(text)
+            return number if abs(number) <= MAX_ID else None
+        return text if len(text) <= MAX_NAME_CHARS else None
     return None
 
 
-def parse_objects(part: FormPart) -> list[ObjectRef]:
-    """A JSON list of object ids or names (a single id or name is accepted too), de-duplicated."""
+def _shown(item: Any) -> str:
+    """A short repr for messages (a 1 MiB string is not echoed back)."""
+    text = repr(item)
+    return text if len(text) <= 64 else f"{text[:61]}..."
+
+
+def parse_objects(part: FormPart, catalogue_size: int | None = None) -> list[ObjectRef]:
+    """A JSON list of object ids or names (a single id or name is accepted too), de-duplicated
+    in request order (a dict: linear time), at most `catalogue_size` distinct ones."""
     value = _json(part, "invalid_objects", "a list of object ids or names, e.g. [1, 5, \"can\"]")
     items = value if isinstance(value, list) else [value]
     if not items:
         raise ApiError(400, "invalid_objects", "objects is an empty list; leave the part out to look for every object")
-    refs: list[ObjectRef] = []
+    if len(items) > MAX_OBJECT_REFS:
+        raise ApiError(400, "invalid_objects", f"objects has {len(items)} entries; at most {MAX_OBJECT_REFS} are accepted")
+    refs: dict[ObjectRef, None] = {}
     for item in items:
         ref = _object_ref(item)
         if ref is None:
-            raise ApiError(400, "invalid_objects", f"objects must hold object ids (integers) or names, got {item!r}")
-        if ref not in refs:
-            refs.append(ref)
-    return refs
+            raise ApiError(
+                400, "invalid_objects",
+                f"objects must hold object ids (integers up to {MAX_ID}) or names (up to {MAX_NAME_CHARS} characters), "
+                f"got {_shown(item)}",
+            )
+        refs[ref] = None
+    if catalogue_size is not None and len(refs) > catalogue_size:
+        raise ApiError(
+            400, "invalid_objects", f"objects names {len(refs)} distinct objects but the model knows only {catalogue_size}"
+        )
+    return list(refs)
 
 
-def parse_detections(part: FormPart) -> list[tuple[ObjectRef, tuple[float, float, float, float]]]:
-    """`[{"object_id": 5, "bbox": [x, y, w, h]}, ..]` with finite numbers and w, h > 0 (pixels)."""
+def parse_detections(part: FormPart, max_detections: int) -> list[tuple[ObjectRef, tuple[float, float, float, float]]]:
+    """`[{"object_id": 5, "bbox": [x, y, w, h]}, ..]` with finite numbers and w, h > 0 (pixels),
+    at most `max_detections` of them."""
     expected = 'a list like [{"object_id": 5, "bbox": [x, y, w, h]}]'
     value = _json(part, "invalid_detections", expected)
     if not isinstance(value, list):
         raise ApiError(400, "invalid_detections", f"detections must be {expected}")
-    if len(value) > MAX_DETECTIONS:
-        raise ApiError(400, "invalid_detections", f"at most {MAX_DETECTIONS} detections per request, got {len(value)}")
+    if len(value) > max_detections:
+        raise ApiError(400, "invalid_detections", f"at most {max_detections} detections per request (server limit), got {len(value)}")
     detections = []
     for i, item in enumerate(value):
         if not isinstance(item, dict) or "object_id" not in item or "bbox" not in item:
@@ -198,11 +244,34 @@ def parse_detections(part: FormPart) -> list[tuple[ObjectRef, tuple[float, float
     return detections
 
 
-def decode_estimate(parts: Mapping[str, FormPart], *, max_image_pixels: int, max_instances_cap: int) -> EstimateInput:
+def request_cost(pixels: int, searches: int, max_instances: int) -> int:
+    """The work budget unit of one request: pixels x object searches x instances per search.
+
+    Preprocessing grows with the pixels, the pose search with the searches (one per detection
+    box plus one per object without a box) and each search with the instances asked for.
+    """
+    return pixels * max(1, searches) * max_instances
+
+
+def decode_estimate(
+    parts: Mapping[str, FormPart],
+    *,
+    max_image_pixels: int,
+    max_instances_cap: int,
+    max_detections: int,
+    max_request_cost: int | None = None,
+    catalogue_size: int | None = None,
+) -> EstimateInput:
     """Validate and decode every part of an estimate request (CPU work: call it off the event loop).
 
+    Every check before the image decode is linear in the part sizes, and the cost budget
+    (`request_cost` <= `max_request_cost`) is checked from the image headers, so an expensive
+    request is refused before any heavy work. `catalogue_size` (objects of the served model)
+    bounds the distinct objects and stands for "every object" in the budget.
+
     Raises:
-        ApiError: 422 for a missing part or a wrong type, 400 for a part that cannot be used.
+        ApiError: 422 for a missing part or a wrong type, 400 for a part that cannot be used,
+            413 part_too_large / 422 over_budget for requests beyond the server's limits.
     """
     start = time.perf_counter()
     missing = [name for name in REQUIRED_PARTS if name not in parts]
@@ -215,11 +284,25 @@ def decode_estimate(parts: Mapping[str, FormPart], *, max_image_pixels: int, max
     # Cheap text parts first, so a typo is reported before any image is decoded.
     K = parse_intrinsics(parts["intrinsics"])
     depth_scale = parse_depth_scale(parts["depth_scale"]) if "depth_scale" in parts else 1.0
-    objects = parse_objects(parts["objects"]) if "objects" in parts else None
-    detections = parse_detections(parts["detections"]) if "detections" in parts else []
+    objects = parse_objects(parts["objects"], catalogue_size) if "objects" in parts else None
+    detections = parse_detections(parts["detections"], max_detections) if "detections" in parts else []
     max_instances = parse_max_instances(parts["max_instances"], max_instances_cap) if "max_instances" in parts else 1
     min_confidence = parse_min_confidence(parts["min_confidence"]) if "min_confidence" in parts else 0.0
     refine = parse_refine(parts["refine"]) if "refine" in parts else False
+    if max_request_cost is not None:
+        header = read_header(parts["rgb"].data)  # None: decode_rgb below says what is wrong
+        if header is not None:
+            n_objects = len(objects) if objects is not None else (catalogue_size or 1)
+            cost = request_cost(header.width * header.height, len(detections) + n_objects, max_instances)
+            if cost > max_request_cost:
+                raise ApiError(
+                    422,
+                    "over_budget",
+                    f"this request would cost {cost:,} units ({header.width}x{header.height} pixels x "
+                    f"{len(detections) + n_objects} searches ({len(detections)} detections + {n_objects} objects) x "
+                    f"{max_instances} instances), more than the server's budget of {max_request_cost:,}; "
+                    "send fewer detections or objects, a lower max_instances or a smaller image",
+                )
     rgb = decode_rgb(parts["rgb"].data, max_image_pixels)
     depth = decode_depth(parts["depth"].data, max_image_pixels)
     if rgb.shape[:2] != depth.shape:

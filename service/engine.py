@@ -2,8 +2,12 @@
 
 Request path (all CPU work runs in `cpu_pool` threads, never on the event loop):
 
-    admit (bounded) -> decode -> prepare (CPU) -> queue -> batcher: ONE scene-network pass for up
-    to `max_batch` frames (in the single `device` thread) -> solve per request (CPU pool) -> answer
+    upload slot (bounded, `max_uploads`) -> body read -> admit (bounded, `queue_size`) -> decode
+    -> prepare (CPU) -> queue -> batcher: ONE scene-network pass for up to `max_batch` frames (in
+    the single `device` thread) -> solve per request (CPU pool) -> answer
+
+A request that timed out or whose client left sets its cancel event: it is checked before each
+stage and before each object of the solve, so its thread stops within one object's search.
 
 The model is swapped whole (`swap`); every job keeps the `LoadedModel` it was prepared with, so a
 batch in flight finishes on the version it started on while new requests use the new one.
@@ -14,6 +18,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
+import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -23,6 +29,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from fcgf6d.estimator import Detection, PoseResult, PreparedScene, SceneFeatures
+from fcgf6d.frames import Cancelled
 from service.decode import EstimateInput, resolve_detections, resolve_objects
 from service.errors import not_ready, overloaded
 from service.loader import LoadedModel
@@ -35,6 +42,7 @@ __all__ = ["Engine", "EstimateOutcome"]
 log = logging.getLogger("service.engine")
 T = TypeVar("T")
 MIN_SCENE_POINTS = 3  # a rigid pose needs three points
+SERVICE_TIME_ALPHA = 0.2  # weight of the newest request in the moving average behind Retry-After
 
 
 @dataclass
@@ -59,7 +67,13 @@ class _Job:
     min_confidence: float
     refine: bool
     future: asyncio.Future[EstimateOutcome]
+    cancel: threading.Event = field(default_factory=threading.Event)
     enqueued_at: float = field(default_factory=time.perf_counter)
+
+    @property
+    def abandoned(self) -> bool:
+        """Answered already (e.g. failed) or given up by its request: no more work for it."""
+        return self.future.done() or self.cancel.is_set()
 
 
 class Engine:
@@ -71,6 +85,8 @@ class Engine:
         self.metrics = metrics
         self._model: LoadedModel | None = None
         self._admitted = 0
+        self._uploading = 0
+        self._service_s: float | None = None  # moving average of an admitted request's time
         self._queue: asyncio.Queue[_Job] | None = None
         self._worker: asyncio.Task[None] | None = None
         self._solving: set[asyncio.Task[None]] = set()
@@ -103,6 +119,32 @@ class Engine:
 
     # ---------------------------------------------------------------- admission
 
+    def retry_after_s(self) -> int:
+        """Seconds until a slot is likely free: the admitted requests (plus the caller) times the
+        average time of one, over the solve workers; within [retry_after_s, max_retry_after_s]."""
+        low, high = self.settings.retry_after_s, max(self.settings.retry_after_s, self.settings.max_retry_after_s)
+        if self._service_s is None:
+            return low
+        estimate = math.ceil(self._service_s * (self._admitted + 1) / self.settings.solve_workers)
+        return min(high, max(low, estimate))
+
+    @contextlib.contextmanager
+    def upload_slot(self) -> Iterator[None]:
+        """Count a request whose body is being received against `max_uploads` (503 above): slow
+        uploaders hold these, never an admission slot."""
+        if self._uploading >= self.settings.max_uploads:
+            self.metrics.rejected.labels(reason="uploads").inc()
+            raise overloaded(
+                f"the server is receiving {self._uploading} request bodies (limit {self.settings.max_uploads}); "
+                "retry after the Retry-After delay",
+                self.retry_after_s(),
+            )
+        self._uploading += 1
+        try:
+            yield
+        finally:
+            self._uploading -= 1
+
     @contextlib.contextmanager
     def admit(self) -> Iterator[None]:
         """Count a request against `queue_size`; 503 overloaded when the bound is reached."""
@@ -111,15 +153,18 @@ class Engine:
             raise overloaded(
                 f"the server is busy ({self._admitted} requests in progress, limit {self.settings.queue_size}); "
                 "retry after the Retry-After delay",
-                self.settings.retry_after_s,
+                self.retry_after_s(),
             )
         self._admitted += 1
         self.metrics.admitted.set(self._admitted)
+        start = time.perf_counter()
         try:
             yield
         finally:
             self._admitted -= 1
             self.metrics.admitted.set(self._admitted)
+            took = time.perf_counter() - start
+            self._service_s = took if self._service_s is None else (1 - SERVICE_TIME_ALPHA) * self._service_s + SERVICE_TIME_ALPHA * took
 
     async def run_cpu(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         """Run blocking CPU work (decode, preprocess, solve) in the engine's thread pool."""
@@ -128,8 +173,10 @@ class Engine:
 
     # ------------------------------------------------------------------ serving
 
-    async def estimate(self, request: EstimateInput) -> EstimateOutcome:
-        """Poses for one decoded request (raises ApiError 400 for unknown objects, 503 when not ready)."""
+    async def estimate(self, request: EstimateInput, cancel: threading.Event | None = None) -> EstimateOutcome:
+        """Poses for one decoded request (raises ApiError 400 for unknown objects, 503 when not
+        ready, `Cancelled` once `cancel` is set: checked between stages and objects)."""
+        cancel = cancel if cancel is not None else threading.Event()
         model = self.require_model()
         objects = resolve_objects(model.bundle, request.objects)
         detections = resolve_detections(model.bundle, request.detections)
@@ -137,7 +184,7 @@ class Engine:
         if not np.any(request.frame.depth):
             # Nothing measured: every object is "not found"; the network has nothing to look at.
             return EstimateOutcome(model, [], objects, nothing)
-        scene = await self.run_cpu(model.estimator.prepare, request.frame, detections, objects=objects)
+        scene = await self.run_cpu(_unless_cancelled, cancel, model.estimator.prepare, request.frame, detections, objects=objects)
         if scene.network_points < MIN_SCENE_POINTS:  # e.g. everything beyond max_depth_mm
             return EstimateOutcome(model, [], objects, {**nothing, "preprocess": scene.timings_ms.get("preprocess", 0.0)})
         if self._queue is None:
@@ -151,7 +198,10 @@ class Engine:
             min_confidence=request.min_confidence,
             refine=request.refine,
             future=asyncio.get_running_loop().create_future(),
+            cancel=cancel,
         )
+        if cancel.is_set():
+            raise Cancelled("the request was given up before its network pass")
         try:
             self._queue.put_nowait(job)
         except asyncio.QueueFull:
@@ -200,7 +250,7 @@ class Engine:
             except asyncio.TimeoutError:
                 break
         self.metrics.queue_depth.set(queue.qsize())
-        return [job for job in jobs if not job.future.done()]  # drop requests that timed out meanwhile
+        return [job for job in jobs if not job.abandoned]  # drop requests that timed out or left meanwhile
 
     async def _batcher(self) -> None:
         assert self._queue is not None
@@ -239,7 +289,7 @@ class Engine:
             task.add_done_callback(self._solving.discard)
 
     async def _solve(self, job: _Job, feats: SceneFeatures, network_ms: float, batch_size: int, pass_start: float) -> None:
-        if job.future.done():
+        if job.abandoned:
             return
         try:
             poses, not_found, timings = await self.run_cpu(
@@ -251,8 +301,9 @@ class Engine:
                 max_instances=job.max_instances,
                 min_confidence=job.min_confidence,
                 refine=job.refine,
+                should_stop=job.cancel.is_set,
             )
-        except Exception as exc:
+        except Exception as exc:  # Cancelled included: the request gave up
             if not job.future.done():
                 job.future.set_exception(exc)
             return
@@ -267,3 +318,10 @@ class Engine:
         if not job.future.done():
             job.future.set_result(EstimateOutcome(job.model, poses, sorted(not_found), timings))
 
+
+
+def _unless_cancelled(cancel: threading.Event, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    """`fn(*args, **kwargs)` unless `cancel` was set while the call waited for a thread."""
+    if cancel.is_set():
+        raise Cancelled(f"the request was given up before {getattr(fn, '__name__', 'a stage')}")
+    return fn(*args, **kwargs)

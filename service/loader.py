@@ -69,7 +69,8 @@ def resolve_device(setting: str) -> torch.device:
 
 
 def resolve_served(store: ModelStore, ref: str, fallback_latest: bool) -> tuple[ResolvedVersion, str]:
-    """Resolve the served reference; when its alias does not exist and `fallback_latest`, use NAME@latest.
+    """Resolve the served reference; when its alias does not exist and `fallback_latest`, use NAME@latest
+    (an alias that exists but names a missing version raises NotFound).
 
     Returns:
         (the version, a note saying how it was chosen, e.g. "lmo@production -> 3").
@@ -85,6 +86,14 @@ def resolve_served(store: ModelStore, ref: str, fallback_latest: bool) -> tuple[
         is_alias = isinstance(parsed.selector, str) and parsed.selector != LATEST
         if not (fallback_latest and is_alias):
             raise
+        # Only a missing alias falls back; an alias that points at a missing version is an
+        # error (the current model keeps serving), never a silent switch to an unpromoted latest.
+        try:
+            dangling = parsed.selector in store.aliases(parsed.name)
+        except NotFound:  # no such model at all: resolving latest below says so
+            dangling = False
+        if dangling:
+            raise exc
         resolved = store.resolve(f"{parsed.name}@{LATEST}")
         return resolved, f"{ref} -> {resolved.version} (fallback to latest: {exc})"
 

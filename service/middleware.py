@@ -5,6 +5,7 @@ Both are plain ASGI (not `BaseHTTPMiddleware`) so that bodies stream through unt
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import re
 import time
@@ -22,6 +23,7 @@ __all__ = ["BodyLimitMiddleware", "RequestContextMiddleware", "REQUEST_ID_HEADER
 REQUEST_ID_HEADER = "x-request-id"
 _REQUEST_ID_RE = re.compile(r"[A-Za-z0-9._:@-]{1,128}")
 ESTIMATE_PATH = "/estimate"
+SHUTDOWN_RETRY_AFTER_S = 5  # another replica (or this one restarted) should answer by then
 access_log = logging.getLogger("service.access")
 
 
@@ -47,8 +49,9 @@ class RequestContextMiddleware:
     """Gives every request an id (X-Request-ID in, or a new one; echoed in the answer), writes one
     access log line per request and counts it in pose_requests_total / _duration_seconds.
 
-    Exceptions that escape the app are answered with a JSON 500 here, so nothing returns a
-    non-JSON error.
+    Exceptions that escape the app are answered with a JSON 500 here, and a request cancelled
+    by the server (the end of the shutdown grace period) with a JSON 503 shutting_down and
+    Retry-After, so nothing returns uvicorn's plain-text 500.
     """
 
     def __init__(self, app: ASGIApp, metrics: ServiceMetrics, model_version: Callable[[], str | None]) -> None:
@@ -82,6 +85,16 @@ class RequestContextMiddleware:
             self.metrics.inflight.inc()
         try:
             await self.app(scope, receive, send_with_id)
+        except asyncio.CancelledError:
+            status = 503
+            if not started:
+                body = error_body("shutting_down", "the server shut down before answering; retry after the Retry-After delay")
+                headers = [(b"retry-after", str(SHUTDOWN_RETRY_AFTER_S).encode()), (b"connection", b"close")]
+                try:
+                    await _send_json(send_with_id, 503, body, headers)
+                except Exception:  # the connection is gone: nobody to tell
+                    pass
+            raise  # uvicorn sees the cancellation and closes the connection after the answer
         except Exception:
             access_log.exception("unhandled error", extra=log_fields(request_id=request_id, path=scope["path"]))
             status = 500

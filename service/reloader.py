@@ -3,8 +3,8 @@
 The store's `watch_token(name)` changes whenever an alias moves or a version is published; only
 then is the reference resolved again. A new version is verified, loaded and warmed up beside the
 serving one (in a thread) and swapped in atomically. A broken version is refused, counted in
-pose_model_reloads_total{result="failure"} and not tried again until the token changes, while
-the old version keeps serving.
+pose_model_reloads_total{result="failure"} once (a forced retry of it is not counted again) and
+not tried again until the token changes, while the old version keeps serving.
 """
 
 from __future__ import annotations
@@ -77,9 +77,12 @@ class Reloader:
             current = self.engine.model
             if current is not None and current.resolved == resolved:
                 return ReloadOutcome("unchanged", f"already serving {resolved.ref}")
-            if resolved.version in self._refused and not force:
+            refused_before = resolved.version in self._refused
+            if refused_before and not force:
                 return ReloadOutcome("unchanged", f"{resolved.ref} was refused: {self._refused[resolved.version]}")
-            return await self._load(resolved, note, count=not initial)
+            # A forced retry of a version refused already is not a new failure: counting it again
+            # would let anyone who can call /v1/reload fire the reload-failure alert at will.
+            return await self._load(resolved, note, count=not initial and not refused_before)
 
     async def _load(self, resolved: ResolvedVersion, note: str, count: bool) -> ReloadOutcome:
         start = time.perf_counter()

@@ -10,12 +10,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from fcgf6d.estimator import EstimatorConfig
 
-__all__ = ["MIB", "Settings", "parse_cli"]
+__all__ = ["MIB", "Settings", "admin_token", "parse_cli"]
 
 MIB = 1 << 20
 
@@ -50,19 +50,47 @@ class Settings(BaseSettings):
 
     # Admission, batching and timeouts.
     max_body_bytes: int = Field(32 * MIB, ge=1024, description="largest accepted request body in bytes (413 above)")
-    max_image_pixels: int = Field(4096 * 4096, ge=1, description="largest accepted image, width x height")
-    queue_size: int = Field(
-        16, ge=1, description="estimate requests admitted at once (reading, decoding, queued or solving); 503 above"
+    max_image_pixels: int = Field(
+        1920 * 1200, ge=1, description="largest accepted image, width x height (1920x1200: the largest documented sensor)"
     )
+    max_detections: int = Field(64, ge=1, description="detections accepted in one request (400 above)")
+    max_request_cost: int = Field(
+        1920 * 1200 * 32,
+        ge=1,
+        description="work budget of one request: pixels x searches (detections + objects) x max_instances; 422 over_budget above",
+    )
+    queue_size: int = Field(
+        8, ge=1, description="estimate requests admitted at once after their body arrived (decoding, queued or solving); 503 above"
+    )
+    max_uploads: int = Field(64, ge=1, description="estimate bodies being received at once, before admission; 503 above")
+    body_chunk_timeout_s: float = Field(10.0, gt=0, description="longest wait for the next chunk of a request body; 408 past it")
+    upload_timeout_s: float = Field(60.0, gt=0, description="longest time to receive a whole request body; 408 past it")
     max_batch: int = Field(4, ge=1, description="frames sent through the scene network in one pass")
     batch_wait_ms: float = Field(
         2.0, ge=0, description="how long the batcher waits for more frames after the first one"
     )
     request_timeout_s: float = Field(30.0, gt=0, description="per-request deadline; 503 request_timeout past it")
     max_instances: int = Field(10, ge=1, description="upper bound of the max_instances request part")
-    retry_after_s: int = Field(1, ge=0, description="Retry-After (seconds) sent with 503 overloaded answers")
+    retry_after_s: int = Field(
+        2, ge=0, description="smallest Retry-After (seconds) of 503 overloaded answers; more when the queue is long"
+    )
+    max_retry_after_s: int = Field(60, ge=0, description="largest Retry-After (seconds) of 503 overloaded answers")
     solve_workers: int = Field(2, ge=1, description="threads that decode, preprocess and solve requests")
     cpu_threads: int | None = Field(None, ge=1, description="torch intra-op threads (default: torch's choice)")
+
+    # Connections (uvicorn).
+    max_connections: int = Field(256, ge=1, description="open connections + in-flight requests (uvicorn limit_concurrency); 503 above")
+    keep_alive_s: float = Field(5.0, gt=0, description="idle keep-alive connections are closed after this long")
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="connections that have not sent complete request headers this long after connecting or their last answer are closed"
+    )
+    max_header_bytes: int = Field(16384, ge=1024, description="largest request line + headers (h11); 431 / closed above")
+
+    # Admin endpoints (POST /v1/reload).
+    admin_token: SecretStr | None = Field(
+        None, description="Bearer token of the admin endpoints; unset (and no admin_token_file): they answer 403"
+    )
+    admin_token_file: Path | None = Field(None, description="file holding the admin token (a mounted secret)")
 
     # Hot reload.
     reload_poll_s: float = Field(5.0, ge=0, description="seconds between model store checks (0 = never)")
@@ -89,6 +117,29 @@ class Settings(BaseSettings):
 
         parse_ref(value)  # raises InvalidRef (a ValueError) naming the expected forms
         return value
+
+
+def admin_token(settings: Settings) -> bytes | None:
+    """The admin token (from `admin_token`, else `admin_token_file`), or None when admin is off.
+
+    Raises:
+        ValueError: the token file cannot be read or is empty (refuse to start rather than run
+            with admin silently off).
+    """
+    if settings.admin_token is not None:
+        token = settings.admin_token.get_secret_value().strip()
+        if not token:
+            raise ValueError("admin_token is set but empty")
+        return token.encode()
+    if settings.admin_token_file is None:
+        return None
+    try:
+        token = settings.admin_token_file.read_text().strip()
+    except OSError as exc:
+        raise ValueError(f"cannot read admin_token_file {settings.admin_token_file}: {exc}") from None
+    if not token:
+        raise ValueError(f"admin_token_file {settings.admin_token_file} is empty")
+    return token.encode()
 
 
 def parse_cli(argv: list[str] | None) -> Settings:

@@ -207,7 +207,7 @@ def test_overloaded_queue_answers_503(live_server, model_store_root, rendered_fr
         for t in threads:
             t.join()
         assert set(statuses) <= {200, 503} and 200 in statuses and 503 in statuses, statuses
-        assert all(value == "1" for value in retry_after)
+        assert all(int(value) >= 2 for value in retry_after), retry_after  # at least retry_after_s, more with a queue
         metrics = server.metrics()
         assert metrics[("pose_rejected_requests_total", (("reason", "overloaded"),))] == statuses.count(503)
         # Nothing piled up: the next request is served at once.
@@ -218,5 +218,5 @@ def test_request_timeout_answers_503(live_server, model_store_root, rendered_fra
     with live_server(model_store=model_store_root, request_timeout_s=0.001, warmup=False, reload_poll_s=0) as server:
         response = httpx.post(f"{server.url}/estimate", files=rendered_frames[0].parts(), timeout=60)
         _assert_error(response, 503, "request_timeout")
-        assert response.headers["retry-after"] == "1"
+        assert int(response.headers["retry-after"]) >= 2  # retry_after_s at least
         assert json.loads(httpx.get(f"{server.url}/readyz").text)["ready"] is True

@@ -10,6 +10,9 @@ import httpx
 
 from model_store import STORE_KEYS, ModelStore
 
+ADMIN_TOKEN = "reload-tests-token"
+ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+
 
 def _reloads(server, result: str) -> float:
     return server.metrics()[("pose_model_reloads_total", (("result", result),))]
@@ -79,7 +82,7 @@ def test_corrupt_version_is_refused_and_old_one_keeps_serving(live_server, tmp_p
     publish_tiny_model(root, seed=0)
     store = ModelStore(root)
     frame = rendered_frames[0]
-    with live_server(model_store=root) as server:
+    with live_server(model_store=root, admin_token=ADMIN_TOKEN) as server:
         broken = publish_tiny_model(root, seed=2, promote=None)
         _corrupt(store, broken, "scene_net.safetensors")
         with _SteadyClient(server.url, frame) as steady:
@@ -90,16 +93,16 @@ def test_corrupt_version_is_refused_and_old_one_keeps_serving(live_server, tmp_p
         assert all(status == 200 and version == "1" for status, version in steady.answers), steady.answers
         assert httpx.get(f"{server.url}/v1/model").json()["version"] == "1"
         assert _model_info_versions(server) == ["1"]
-        # A forced check retries once and reports why it refused.
-        forced = httpx.post(f"{server.url}/v1/reload").json()
+        # A forced check retries once and reports why it refused, without counting the same refusal again.
+        forced = httpx.post(f"{server.url}/v1/reload", headers=ADMIN).json()
         assert forced["result"] == "failure" and "corrupt" in forced["message"] and forced["model"]["version"] == "1"
-        assert _reloads(server, "failure") == 2
+        assert _reloads(server, "failure") == 1
 
         # A good version promoted afterwards is taken.
         fixed = publish_tiny_model(root, seed=3)
         server.wait_for(lambda: httpx.get(f"{server.url}/v1/model").json()["version"] == str(fixed), 30, "the fixed version")
         assert _reloads(server, "success") == 1
-        again = httpx.post(f"{server.url}/v1/reload").json()
+        again = httpx.post(f"{server.url}/v1/reload", headers=ADMIN).json()
         assert again["result"] == "unchanged" and again["model"]["version"] == str(fixed)
 
 
@@ -108,7 +111,7 @@ def test_version_that_fails_to_load_is_refused(live_server, tmp_path, publish_ti
     root = tmp_path / "store"
     publish_tiny_model(root, seed=0)
     store = ModelStore(root)
-    with live_server(model_store=root, reload_poll_s=0) as server:
+    with live_server(model_store=root, reload_poll_s=0, admin_token=ADMIN_TOKEN) as server:
         good = store.resolve("lmo@1").path
         files = {name: (good / name).read_bytes() for name in ("scene_net.safetensors", "object_net.safetensors", "objects.json")}
         files["objects.safetensors"] = (good / "object_net.safetensors").read_bytes()  # wrong tensors, valid checksums
@@ -116,7 +119,7 @@ def test_version_that_fails_to_load_is_refused(live_server, tmp_path, publish_ti
         extra = {k: v for k, v in manifest.items() if k not in STORE_KEYS}
         bad = store.publish("lmo", files, extra)
         store.promote("lmo", bad, "production")
-        outcome = httpx.post(f"{server.url}/v1/reload").json()
+        outcome = httpx.post(f"{server.url}/v1/reload", headers=ADMIN).json()
         assert outcome["result"] == "failure" and outcome["model"]["version"] == "1"
         assert "objects.safetensors lacks" in outcome["message"]
         assert server.is_ready() and _reloads(server, "failure") == 1

@@ -83,13 +83,13 @@ def test_parse_text_parts():
         parse_intrinsics(_part("intrinsics", '{"K": [[500, 1, 320], [0, 510, 240], [0, 0, 1]]}'))
     assert parse_objects(_part("objects", '[5, "can", "5", 1]')) == [5, "can", 1]
     assert parse_objects(_part("objects", '"ape"')) == ["ape"]
-    assert parse_detections(_part("detections", '[{"object_id": "can", "bbox": [1, 2, 3, 4]}]')) == [("can", (1.0, 2.0, 3.0, 4.0))]
+    assert parse_detections(_part("detections", '[{"object_id": "can", "bbox": [1, 2, 3, 4]}]'), max_detections=4) == [("can", (1.0, 2.0, 3.0, 4.0))]
 
 
 def test_decode_estimate_reports_cheap_errors_first():
     parts = {"rgb": _part("rgb", b"not decoded yet"), "depth": _part("depth", b"x"), "intrinsics": _part("intrinsics", "{}")}
     with pytest.raises(ApiError) as info:
-        decode_estimate(parts, max_image_pixels=100, max_instances_cap=3)
+        decode_estimate(parts, max_image_pixels=100, max_instances_cap=3, max_detections=4)
     assert (info.value.status, info.value.code) == (400, "invalid_intrinsics")
 
 
