@@ -291,7 +291,7 @@ def decode_estimate(
     refine = parse_refine(parts["refine"]) if "refine" in parts else False
     if max_request_cost is not None:
         header = read_header(parts["rgb"].data)  # None: decode_rgb below says what is wrong
-        if header is not None:
+        if header is not None and header.width * header.height <= max_image_pixels:  # else: invalid_rgb below
             n_objects = len(objects) if objects is not None else (catalogue_size or 1)
             cost = request_cost(header.width * header.height, len(detections) + n_objects, max_instances)
             if cost > max_request_cost:

@@ -1,0 +1,117 @@
+"""Issue 21 fixes below HTTP: object references, voxel keys, the admin token, dangling aliases,
+the solve's cancellation and the request cost budget (real objects, no mocks)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fcgf6d.geometry import voxelize
+from model_store import ModelStore, NotFound
+from service.decode import decode_estimate, parse_objects
+from service.errors import ApiError
+from service.loader import resolve_served
+from service.multipart import FormPart
+from service.settings import Settings, admin_token
+
+
+def _part(name: str, text: str) -> FormPart:
+    return FormPart(name=name, data=text.encode())
+
+
+def test_voxel_keys_of_a_huge_extent_do_not_overflow():
+    """A focal length of 0.001 px back-projects to ~1e8 mm: packed int64 keys would wrap."""
+    rng = np.random.default_rng(0)
+    points = np.concatenate([rng.uniform(-3e8, 3e8, (500, 3)), rng.uniform(0, 30, (500, 3))])
+    vox = voxelize(points, 6.0, mode="first")
+    expected = np.unique(np.floor(points / 6.0).astype(np.int64), axis=0)
+    assert np.array_equal(np.sort(vox.coords.astype(np.int64), axis=0), np.sort(expected, axis=0))
+    assert np.array_equal(np.floor(points[vox.representative] / 6.0).astype(np.int64), vox.coords)
+
+
+def test_object_refs_are_validated_in_linear_time():
+    refs = parse_objects(_part("objects", json.dumps(list(range(1000, 1000 + 1000)) * 1)))
+    assert len(refs) == 1000
+    assert parse_objects(_part("objects", '[3, 3, "3", "ape", "ape", 1]')) == [3, "ape", 1]
+    with pytest.raises(ApiError) as exc:
+        parse_objects(_part("objects", json.dumps(list(range(20)))), catalogue_size=8)
+    assert (exc.value.status, exc.value.code) == (400, "invalid_objects")
+    assert parse_objects(_part("objects", '["²"]')) == ["²"]  # a name (not int("²")): unknown_object later
+    for text in (json.dumps([10**4000]), json.dumps(["9" * 5000]), "9" * 5000, "[" * 2000 + "]" * 2000):
+        with pytest.raises(ApiError) as exc:
+            parse_objects(_part("objects", text))
+        assert (exc.value.status, exc.value.code) == (400, "invalid_objects"), text[:20]
+
+
+def test_bundle_object_by_ref_refuses_odd_digits(service_server):
+    bundle = service_server.engine.model.bundle
+    for ref in ("²", "٣", "9" * 5000, "-" + "1" * 30):
+        with pytest.raises(KeyError):
+            bundle.object_by_ref(ref)
+    assert bundle.object_by_ref("1").id == 1
+
+
+def test_cost_budget_is_checked_before_decoding(rendered_frames):
+    frame = rendered_frames[0]
+    parts = {name: FormPart(name=name, data=data) for name, (_, data, _) in frame.parts().items()}
+    parts["detections"] = _part("detections", json.dumps([{"object_id": 1, "bbox": [1, 1, 50, 50]}] * 9))
+    parts["max_instances"] = _part("max_instances", "2")
+    pixels = frame.depth.size
+    kwargs = dict(max_image_pixels=10**7, max_instances_cap=10, max_detections=64, catalogue_size=8)
+    # 9 detections + 8 objects (all of them) = 17 searches x 2 instances
+    decode_estimate(parts, max_request_cost=pixels * 17 * 2, **kwargs)
+    with pytest.raises(ApiError) as exc:
+        decode_estimate(parts, max_request_cost=pixels * 17 * 2 - 1, **kwargs)
+    assert (exc.value.status, exc.value.code) == (422, "over_budget")
+
+
+def test_admin_token_from_value_or_file(tmp_path):
+    assert admin_token(Settings()) is None
+    assert admin_token(Settings(admin_token="s3cret")) == b"s3cret"
+    secret = tmp_path / "token"
+    secret.write_text("from-a-file\n")
+    assert admin_token(Settings(admin_token_file=secret)) == b"from-a-file"
+    secret.write_text("  \n")
+    with pytest.raises(ValueError, match="empty"):
+        admin_token(Settings(admin_token_file=secret))
+    with pytest.raises(ValueError, match="cannot read"):
+        admin_token(Settings(admin_token_file=tmp_path / "missing"))
+
+
+def test_dangling_alias_is_an_error_not_latest(tmp_path, publish_tiny_model):
+    root = tmp_path / "store"
+    publish_tiny_model(root, seed=0)
+    publish_tiny_model(root, seed=1, promote=None)  # 2: published, not promoted
+    store = ModelStore(root)
+    assert resolve_served(store, "lmo@production", True)[0].version == 1
+    assert resolve_served(store, "lmo@staging", True)[0].version == 2  # a missing alias still falls back
+    aliases = root / "lmo" / "aliases.json"
+    doc = json.loads(aliases.read_text())
+    doc["aliases"]["production"] = 99
+    doc["counter"] += 1
+    aliases.write_text(json.dumps(doc))
+    with pytest.raises(NotFound, match="99"):
+        resolve_served(store, "lmo@production", True)
+
+
+def test_solve_stops_when_asked(service_server, rendered_frames):
+    from fcgf6d.estimator import Frame
+    from fcgf6d.frames import Cancelled
+
+    estimator = service_server.engine.model.estimator
+    frame = rendered_frames[0]
+    scene = estimator.prepare(Frame(frame.rgb, frame.depth, frame.K, 1.0))
+    feats = estimator.scene_features([scene])[0]
+    calls: list[int] = []
+
+    def stop_after_two() -> bool:
+        calls.append(1)
+        return len(calls) > 2
+
+    with pytest.raises(Cancelled):
+        estimator.solve(scene, feats, objects=None, should_stop=stop_after_two)
+    assert len(calls) == 3  # checked before each object; the third object was never searched
+    poses, not_found, _ = estimator.solve(scene, feats, objects=[1], should_stop=lambda: False)
+    assert len(poses) + len(not_found) == 1
