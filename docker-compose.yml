@@ -18,11 +18,14 @@ x-service-env: &service-env
   POSE_MODEL: ${POSE_MODEL:-lmo@production}
   POSE_DEVICE: cuda
   POSE_LOG_FORMAT: json
+  # POST /v1/reload is off (403) unless a token is set in .env; then it needs Authorization: Bearer.
+  POSE_ADMIN_TOKEN: ${POSE_ADMIN_TOKEN:-}
 
 x-service: &service
   restart: unless-stopped
   ports:
-    - "${POSE_PORT:-8000}:8000"
+    # Loopback only unless POSE_BIND (e.g. 0.0.0.0 behind a firewall or a proxy) says otherwise.
+    - "${POSE_BIND:-127.0.0.1}:${POSE_PORT:-8000}:8000"
   volumes:
     # Read-only: the service only reads the store; the trainer writes it.
     - models:/models:ro
@@ -141,7 +144,7 @@ services:
       - --config.file=/etc/prometheus/prometheus.yml
       - --storage.tsdb.path=/prometheus
       - --storage.tsdb.retention.time=15d
-      - --web.enable-lifecycle
+      # No --web.enable-lifecycle: it would let anyone who reaches the port POST /-/quit.
     volumes:
       - ./docker/prometheus.yml:/etc/prometheus/prometheus.yml:ro
       - ./docker/prometheus-rules.yml:/etc/prometheus/prometheus-rules.yml:ro
@@ -159,8 +162,9 @@ services:
     restart: unless-stopped
     environment:
       GF_SECURITY_ADMIN_USER: ${GRAFANA_ADMIN_USER:-admin}
-      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
-      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      # No default password: read from the secret file below (Grafana does not start without it).
+      GF_SECURITY_ADMIN_PASSWORD__FILE: /run/secrets/grafana_admin_password
+      GF_AUTH_ANONYMOUS_ENABLED: ${GRAFANA_ANONYMOUS:-false}
       GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
       GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/pose-service.json
       GF_ANALYTICS_REPORTING_ENABLED: "false"
@@ -168,6 +172,8 @@ services:
       - ./docker/grafana/provisioning:/etc/grafana/provisioning:ro
       - ./docker/grafana/dashboards:/etc/grafana/dashboards:ro
       - grafana-data:/var/lib/grafana
+    secrets:
+      - grafana_admin_password
     ports:
       - "127.0.0.1:${GRAFANA_PORT:-3000}:3000"
     depends_on:
@@ -178,6 +184,11 @@ services:
       interval: 10s
       timeout: 5s
       retries: 5
+
+secrets:
+  # printf %s "$(openssl rand -hex 16)" > docker/secrets/grafana_admin_password  (docs/deploy.md)
+  grafana_admin_password:
+    file: ${GRAFANA_ADMIN_PASSWORD_FILE:-./docker/secrets/grafana_admin_password}
 
 volumes:
   # The model store shared by the service(s) and the trainer; seeded by models-init.

@@ -120,17 +120,16 @@ class Settings(BaseSettings):
 
 
 def admin_token(settings: Settings) -> bytes | None:
-    """The admin token (from `admin_token`, else `admin_token_file`), or None when admin is off.
+    """The admin token (from a non-empty `admin_token`, else `admin_token_file`), or None when
+    admin is off.
 
     Raises:
         ValueError: the token file cannot be read or is empty (refuse to start rather than run
             with admin silently off).
     """
-    if settings.admin_token is not None:
-        token = settings.admin_token.get_secret_value().strip()
-        if not token:
-            raise ValueError("admin_token is set but empty")
-        return token.encode()
+    if settings.admin_token is not None and settings.admin_token.get_secret_value().strip():
+        return settings.admin_token.get_secret_value().strip().encode()
+    # An empty POSE_ADMIN_TOKEN (compose passes `${POSE_ADMIN_TOKEN:-}`) means "off", like unset.
     if settings.admin_token_file is None:
         return None
     try:

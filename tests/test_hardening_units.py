@@ -69,6 +69,7 @@ def test_cost_budget_is_checked_before_decoding(rendered_frames):
 
 def test_admin_token_from_value_or_file(tmp_path):
     assert admin_token(Settings()) is None
+    assert admin_token(Settings(admin_token="")) is None  # compose's empty ${POSE_ADMIN_TOKEN:-}
     assert admin_token(Settings(admin_token="s3cret")) == b"s3cret"
     secret = tmp_path / "token"
     secret.write_text("from-a-file\n")
