@@ -18,6 +18,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -82,10 +83,13 @@ class RssSampler(threading.Thread):
         return self.peak
 
 
-def run_level(url: str, parts: dict, clients: int, seconds: float) -> dict:
-    """`clients` threads posting for `seconds`; latencies (s) of 200s and a count per status."""
+def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_after: bool = False) -> dict:
+    """`clients` threads posting for `seconds`; latencies (s) of 200s and a count per status.
+    With `honour_retry_after` a client waits the Retry-After of a 503 (capped by the level's
+    end) before its next request, as `PoseClient(retries=..)` does."""
     deadline = time.perf_counter() + seconds
     latencies: list[float] = []
+    rejected: list[float] = []  # latencies of 503 answers: shedding load must be fast
     statuses: dict[str, int] = {}
     lock = threading.Lock()
 
@@ -93,8 +97,11 @@ def run_level(url: str, parts: dict, clients: int, seconds: float) -> dict:
         with httpx.Client(base_url=url, timeout=120) as http:
             while time.perf_counter() < deadline:
                 start = time.perf_counter()
+                retry_after = 0.0
                 try:
-                    status = str(http.post("/estimate", files=parts).status_code)
+                    response = http.post("/estimate", files=parts)
+                    status = str(response.status_code)
+                    retry_after = float(response.headers.get("retry-after", 0)) if status == "503" else 0.0
                 except httpx.TransportError as exc:
                     status = type(exc).__name__
                 elapsed = time.perf_counter() - start
@@ -102,6 +109,10 @@ def run_level(url: str, parts: dict, clients: int, seconds: float) -> dict:
                     statuses[status] = statuses.get(status, 0) + 1
                     if status == "200":
                         latencies.append(elapsed)
+                    elif status == "503":
+                        rejected.append(elapsed)
+                if honour_retry_after and retry_after > 0:
+                    time.sleep(max(0.0, min(retry_after, deadline - time.perf_counter())))
 
     start = time.perf_counter()
     threads = [threading.Thread(target=client) for _ in range(clients)]
@@ -117,7 +128,9 @@ def run_level(url: str, parts: dict, clients: int, seconds: float) -> dict:
 
     return {"clients": clients, "requests": sum(statuses.values()), "ok": len(lat), "errors": sum(statuses.values()) - len(lat),
             "rps": len(lat) / wall, "p50_ms": statistics.median(lat) * 1e3 if lat else float("nan"),
-            "p95_ms": pct(0.95), "p99_ms": pct(0.99), "statuses": statuses}
+            "p95_ms": pct(0.95), "p99_ms": pct(0.99),
+            "p50_503_ms": statistics.median(rejected) * 1e3 if rejected else float("nan"),
+            "max_503_ms": max(rejected) * 1e3 if rejected else float("nan"), "statuses": statuses}
 
 
 def _free_port() -> int:
@@ -128,13 +141,17 @@ def _free_port() -> int:
 
 def start_server(extra: list[str]) -> tuple[subprocess.Popen, str]:
     port = _free_port()
+    # stderr goes to a file, not a pipe nobody reads: under overload every 503 logs a warning,
+    # and a full pipe would block the server's event loop on its next log line.
+    log = tempfile.TemporaryFile(mode="w+")
     proc = subprocess.Popen([sys.executable, "-m", "service", "--port", str(port), "--log-level", "warning", *extra],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=log, text=True)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise SystemExit(f"the server exited: {proc.stderr.read()[-2000:]}")
+            log.seek(0)
+            raise SystemExit(f"the server exited: {log.read()[-2000:]}")
         try:
             if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
                 return proc, url
@@ -153,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="duration of each level (at most 600)")
     parser.add_argument("--objects", type=int, default=0, help="ask for the first N objects of the catalogue (0 = every object)")
     parser.add_argument("--size", default="640x480")
+    parser.add_argument("--honour-retry-after", action="store_true", help="clients wait a 503's Retry-After before retrying")
     parser.add_argument("--json", type=Path)
     args, server_args = parser.parse_known_args(argv)  # the rest goes to `python -m service`
     if not 0 < args.seconds <= 600:
@@ -175,13 +193,14 @@ def main(argv: list[str] | None = None) -> int:
         for clients in (int(v) for v in args.concurrency.split(",")):
             sampler = RssSampler(pid)
             sampler.start()
-            row = run_level(url, parts, clients, args.seconds)
+            row = run_level(url, parts, clients, args.seconds, args.honour_retry_after)
             row["peak_rss_mb"] = sampler.stop() / 2**20 if pid else float("nan")
             statuses = row.pop("statuses")
             rows.append(row)
             params = {"model": f"{model['name']}@{model['version']}", "device": model["device"], "clients": clients,
-                      "seconds": args.seconds, "objects": args.objects or len(objects), "size": args.size}
-            for metric in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "peak_rss_mb"):
+                      "seconds": args.seconds, "objects": args.objects or len(objects), "size": args.size,
+                      "honour_retry_after": args.honour_retry_after}
+            for metric in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "p50_503_ms", "max_503_ms", "peak_rss_mb"):
                 if math.isfinite(row[metric]):  # no peak RSS for a --url server without --pid
                     records.append(record("load", params, metric, row[metric]))
             print(f"{clients} clients: {row['rps']:.2f} req/s, statuses {statuses}", file=sys.stderr)

@@ -273,6 +273,8 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             engine.require_model()
         # The body is read in an upload slot, before admission: a slow uploader holds a socket
         # and an upload slot (bounded, timed per chunk), never one of the `queue_size` workers.
+        # When no admission slot is free now, refuse before reading the body: shedding is cheap.
+        engine.check_capacity()
         with engine.upload_slot():
             try:
                 chunks = timed_chunks(request.stream(), settings.body_chunk_timeout_s, settings.upload_timeout_s)

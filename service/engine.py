@@ -128,6 +128,17 @@ class Engine:
         estimate = math.ceil(self._service_s * (self._admitted + 1) / self.settings.solve_workers)
         return min(high, max(low, estimate))
 
+    def check_capacity(self) -> None:
+        """503 overloaded at once when every admission slot is taken: a request that could not
+        be admitted is refused before its body is read (shedding load must be cheap)."""
+        if self._admitted >= self.settings.queue_size:
+            self.metrics.rejected.labels(reason="overloaded").inc()
+            raise overloaded(
+                f"the server is busy ({self._admitted} requests in progress, limit {self.settings.queue_size}); "
+                "retry after the Retry-After delay",
+                self.retry_after_s(),
+            )
+
     @contextlib.contextmanager
     def upload_slot(self) -> Iterator[None]:
         """Count a request whose body is being received against `max_uploads` (503 above): slow
@@ -148,13 +159,7 @@ class Engine:
     @contextlib.contextmanager
     def admit(self) -> Iterator[None]:
         """Count a request against `queue_size`; 503 overloaded when the bound is reached."""
-        if self._admitted >= self.settings.queue_size:
-            self.metrics.rejected.labels(reason="overloaded").inc()
-            raise overloaded(
-                f"the server is busy ({self._admitted} requests in progress, limit {self.settings.queue_size}); "
-                "retry after the Retry-After delay",
-                self.retry_after_s(),
-            )
+        self.check_capacity()
         self._admitted += 1
         self.metrics.admitted.set(self._admitted)
         start = time.perf_counter()

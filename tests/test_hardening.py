@@ -24,7 +24,7 @@ ADMIN = {"Authorization": f"Bearer {TOKEN}"}
 LMO_IDS = (1, 5, 6, 8, 9, 10, 11, 12)
 # Short limits so that each trigger test runs in seconds.
 HARDENED = dict(
-    header_timeout_s=1.0, keep_alive_s=1.0, body_chunk_timeout_s=1.0, upload_timeout_s=4.0, queue_size=4,
+    header_timeout_s=1.0, keep_alive_s=1.0, body_chunk_timeout_s=1.0, upload_timeout_s=10.0, queue_size=4,
     max_uploads=32, max_connections=200, admin_token=TOKEN, warmup=False, reload_poll_s=0,
 )
 
@@ -270,7 +270,7 @@ def test_slow_uploaders_cost_a_socket_not_a_worker(hardened, rendered_frames):
             hardened.wait_for(lambda: hardened.engine._uploading == 16, 10, "16 uploads in progress")
             _within_twice(hardened, frame, unloaded)
             assert hardened.engine._uploading == 16 and hardened.engine._admitted == 0
-        # A body that stops arriving is answered 408 after body_chunk_timeout_s.
+        # A body that stops arriving is answered 408 after body_chunk_timeout_s (1 s here).
         answer = slow[0].recv(65536)
         assert answer.startswith(b"HTTP/1.1 408") and b'"body_timeout"' in answer, answer[:300]
     finally:
