@@ -116,3 +116,21 @@ def test_solve_stops_when_asked(service_server, rendered_frames):
     assert len(calls) == 3  # checked before each object; the third object was never searched
     poses, not_found, _ = estimator.solve(scene, feats, objects=[1], should_stop=lambda: False)
     assert len(poses) + len(not_found) == 1
+
+
+def test_compose_monitoring_has_no_default_credentials_and_binds_loopback():
+    import yaml
+
+    from conftest import REPO
+
+    text = (REPO / "docker-compose.yml").read_text()
+    compose = yaml.safe_load(text)
+    grafana = compose["services"]["grafana"]
+    env = grafana["environment"]
+    assert "GF_SECURITY_ADMIN_PASSWORD" not in env and env["GF_SECURITY_ADMIN_PASSWORD__FILE"].startswith("/run/secrets/")
+    assert grafana["secrets"] == ["grafana_admin_password"] and "file" in compose["secrets"]["grafana_admin_password"]
+    assert env["GF_AUTH_ANONYMOUS_ENABLED"] == "${GRAFANA_ANONYMOUS:-false}"
+    assert not any("enable-lifecycle" in arg and not arg.lstrip().startswith("#") for arg in compose["services"]["prometheus"]["command"])
+    ports = [p for name in ("prometheus", "grafana") for p in compose["services"][name]["ports"]]
+    ports += compose["x-service"]["ports"]
+    assert ports and all(p.startswith(("127.0.0.1:", "${POSE_BIND:-127.0.0.1}:")) for p in ports), ports
