@@ -134,3 +134,24 @@ def test_compose_monitoring_has_no_default_credentials_and_binds_loopback():
     ports = [p for name in ("prometheus", "grafana") for p in compose["services"][name]["ports"]]
     ports += compose["x-service"]["ports"]
     assert ports and all(p.startswith(("127.0.0.1:", "${POSE_BIND:-127.0.0.1}:")) for p in ports), ports
+
+
+def test_retry_after_follows_the_queue():
+    from service.engine import Engine
+    from service.metrics import ServiceMetrics
+
+    engine = Engine(Settings(solve_workers=2, queue_size=8, retry_after_s=2, max_retry_after_s=30), ServiceMetrics())
+    try:
+        assert engine.retry_after_s() == 2  # nothing measured yet: the floor
+        for _ in range(3):
+            with engine.admit():
+                pass
+        assert engine.retry_after_s() == 2  # instant requests: the floor
+        engine._service_s, engine._admitted = 3.0, 7  # 8 requests of 3 s on 2 workers: 12 s
+        assert engine.retry_after_s() == 12
+        engine._service_s = 100.0
+        assert engine.retry_after_s() == 30  # capped
+    finally:
+        engine._admitted = 0
+        engine.cpu_pool.shutdown()
+        engine.device_pool.shutdown()
