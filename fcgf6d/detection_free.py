@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry
 from fcgf6d.crops import cut_crop, in_box_region
-from fcgf6d.frames import PoseResult, PreparedScene, SceneCrop, SceneFeatures
+from fcgf6d.frames import Cancelled, PoseResult, PreparedScene, SceneCrop, SceneFeatures
 from fcgf6d.proposals import proposal_detections
 from fcgf6d.search import CloudFeatures, ObjectSearch, pose_result
 
@@ -37,6 +37,7 @@ def search_proposals(
     stop_confidence: float,
     seed: int,
     timings: dict[str, float],
+    should_stop: Callable[[], bool] | None = None,
 ) -> dict[int, list[PoseResult]]:
     """Every pose candidate (one per searched proposal crop) of each object of `searches`.
 
@@ -47,6 +48,7 @@ def search_proposals(
             least `stop_confidence`.
         timings: adds the later ranks' cut and network pass to "proposal_crops" (the searches add
             to "registration").
+        should_stop: checked before each crop's network pass and search; True raises `Cancelled`.
     """
     assert scene.proposals is not None and scene.crop_source is not None
     candidates: dict[int, list[PoseResult]] = {obj_id: [] for obj_id in searches}
@@ -61,12 +63,14 @@ def search_proposals(
             dets = [d for d in proposal_detections(scene.proposals, rank) if d.object_id in unsettled]
             if not dets:
                 break
+            _stop_if(should_stop, rank)
             start = time.perf_counter()
             rng = np.random.default_rng(seed + rank)
             crops = [c for d in dets if (c := cut_crop(*scene.crop_source, None, d, bundle, rng)) is not None]
             ranked = list(zip(crops, cloud_features(crops)))
             timings["proposal_crops"] += (time.perf_counter() - start) * 1e3
         for crop, feats in ranked:
+            _stop_if(should_stop, rank)
             search = searches.get(crop.object_id)
             if search is None or not crop.in_box.any():
                 continue
@@ -75,6 +79,11 @@ def search_proposals(
             if best is not None:
                 candidates[crop.object_id].append(pose_result(search.entry, 0, best))
     return candidates
+
+
+def _stop_if(should_stop: Callable[[], bool] | None, rank: int) -> None:
+    if should_stop is not None and should_stop():
+        raise Cancelled(f"the proposal search stopped at rank {rank}")
 
 
 def choose_instances(

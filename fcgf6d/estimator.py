@@ -230,7 +230,7 @@ class PoseEstimator:
         for det in detections:
             boxes.setdefault(int(det.object_id), []).append(det.bbox)
         if scene.proposals is not None:
-            return self._solve_proposals(scene, scene_feats, entries, max_instances, min_confidence, refine)
+            return self._solve_proposals(scene, scene_feats, entries, max_instances, min_confidence, refine, should_stop)
         if not scene.has_whole:
             uncropped = [e.id for e in entries if not crops_of(scene, e.id, boxes.get(e.id))]
             if uncropped:
@@ -267,7 +267,8 @@ class PoseEstimator:
         return poses, not_found, timings
 
     def _solve_proposals(
-        self, scene: PreparedScene, scene_feats: SceneFeatures, entries: list[ObjectEntry], max_instances: int, min_confidence: float, refine: bool
+        self, scene: PreparedScene, scene_feats: SceneFeatures, entries: list[ObjectEntry], max_instances: int, min_confidence: float,
+        refine: bool, should_stop: Callable[[], bool] | None = None,
     ) -> tuple[list[PoseResult], list[int], dict[str, float]]:
         """`solve` for a scene prepared without detections: each object's proposal crops
         (`fcgf6d.detection_free`)."""
@@ -279,6 +280,7 @@ class PoseEstimator:
         searches = {e.id: ObjectSearch(self.bundle, self.cfg, self.confidence_model, e, self._cloud_features, refine, timings) for e in entries}
         candidates = search_proposals(
             self.bundle, searches, self._cloud_features, scene, scene_feats, max_instances, self.cfg.proposal_stop_confidence, self.cfg.seed, timings,
+            should_stop,
         )
         poses: list[PoseResult] = []
         not_found: list[int] = []
