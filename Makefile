@@ -4,25 +4,46 @@ PY      := .venv/bin/python
 PIP     := .venv/bin/pip
 HOST    ?= 127.0.0.1
 PORT    ?= 8000
+# Every install reads the same pins: torch/open3d in constraints.txt, the rest in the lock.
+LOCK    := -c docker/constraints.txt -c docker/requirements.lock
 
-.PHONY: install test serve bench
+.PHONY: install lint test test-fast serve bench card lock
 
-.venv/.installed: pyproject.toml docker/constraints.txt
+.venv/.installed: pyproject.toml docker/constraints.txt docker/requirements.lock
 	python3 -m venv .venv
 	$(PIP) install -q --upgrade pip
 	# torch first and pinned: on a CPU machine this takes the CPU build from local disk instead
 	# of a several-GB CUDA build.
 	$(PIP) install -q -c docker/constraints.txt torch
-	$(PIP) install -q -c docker/constraints.txt -e '.[dev]'
+	# dev = train (serve + icp + training) + pytest, ruff, mypy.
+	$(PIP) install -q $(LOCK) -e '.[dev]'
 	touch $@
 
 install: .venv/.installed
 
+# ruff lint and mypy, configured in pyproject.toml; .ci/run runs this before `make test`.
+lint: .venv/.installed
+	$(PY) -m ruff check .
+	$(PY) -m mypy
+
+# Every tier: unit, model, server, deploy (and slow).
 test: .venv/.installed
 	$(PY) -m pytest -q
 
+# The unit tier only: under a minute on the 2-core development machine.
+test-fast: .venv/.installed
+	$(PY) -m pytest -q -m "unit and not slow"
+
 serve: .venv/.installed
 	$(PY) -m service --host $(HOST) --port $(PORT)
+
+# docs/model_card.md from the manifests (store + docs/model_history); a test checks it is current.
+card: .venv/.installed
+	$(PY) -m training.model_card
+
+# docker/requirements.lock from the installed .venv (after `make install` and a passing `make test`).
+lock: .venv/.installed
+	$(PY) docker/lock.py
 
 bench: .venv/.installed
 	mkdir -p runs/bench

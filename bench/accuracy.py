@@ -52,7 +52,7 @@ def evaluate_fpfh(bundle, split: str, prior: str, max_frames: int | None, min_vi
             entry = bundle.objects[inst.obj_id]
             points = scene.points_mm
             if prior == "gt":
-                box = gt_box(inst.mask_visib)
+                box = gt_box(inst.mask_visib) if inst.mask_visib is not None else None
                 if box is not None:
                     points = full_points[points_in_boxes(full_pixels, [box])]
             start = time.perf_counter()

@@ -25,6 +25,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -65,7 +66,7 @@ def render_frames(
     for scene_id in range(count):
         (frame,) = render_scene(catalogue, cfg, seed, scene_id, nthreads=1)
         rgb = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
-        boxes = [Detection(i.obj_id, tuple(float(v) for v in i.bbox_visib)) for i in frame.instances if i.visib_fract >= 0.1]
+        boxes = [Detection(i.obj_id, _box(i.bbox_visib)) for i in frame.instances if i.visib_fract >= 0.1]
         frames.append((rgb, cv2.imencode(".png", frame.depth_mm)[1].tobytes(), np.asarray(frame.K, np.float64), boxes))
     return frames
 
@@ -88,8 +89,14 @@ def random_weights_store(arch: str, models_dir: Path, root: Path) -> str:
     return f"bench@{version}"
 
 
+def _box(bbox: Sequence[float]) -> tuple[float, float, float, float]:
+    """A BOP [x, y, w, h] box (pixels) as a detection box."""
+    x, y, w, h = (float(v) for v in bbox)
+    return x, y, w, h
+
+
 def time_once(
-    estimator: PoseEstimator, frame: RenderedFrame, objects: list[int], detections: list[Detection] = (), skip_whole: bool = True
+    estimator: PoseEstimator, frame: RenderedFrame, objects: list[int], detections: Sequence[Detection] = (), skip_whole: bool = True
 ) -> dict[str, float]:
     """One request's stages in ms, as the service runs them (decode -> prepare -> network -> solve)."""
     rgb_png, depth_png, K, _ = frame
@@ -182,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
                         skip = args.whole_scene == "auto"
                         time_once(estimator, frame, objects, detections, skip)  # warm-up (kernel maps, allocator)
                         runs += [time_once(estimator, frame, objects, detections, skip) for _ in range(args.repeats)]
-                    objects = range(min(searched))
+                    objects = list(range(min(searched)))
                     row = {"device": device, "prior": args.prior, "whole": args.whole_scene, "objects": len(objects), "V_S": n_points,
                            "points_seen": int(statistics.median(r["scene_points"] for r in runs))}
                     params = {"model": f"{loaded.name}@{loaded.version}", "device": device, "prior": args.prior, "objects": len(objects),

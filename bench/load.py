@@ -134,7 +134,7 @@ def start_server(extra: list[str]) -> tuple[subprocess.Popen, str]:
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise SystemExit(f"the server exited: {proc.stderr.read()[-2000:]}")
+            raise SystemExit(f"the server exited: {proc.stderr.read()[-2000:] if proc.stderr else ''}")
         try:
             if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
                 return proc, url
@@ -168,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model = httpx.get(f"{url}/v1/model", timeout=10).json()
         objects = [o["id"] for o in httpx.get(f"{url}/v1/objects", timeout=10).json()["objects"]]
-        parts = _frame_parts(tuple(int(v) for v in args.size.split("x")))
+        width, height = (int(v) for v in args.size.split("x"))
+        parts = _frame_parts((width, height))
         if args.objects:
             parts["objects"] = (None, json.dumps(objects[: args.objects]).encode(), "text/plain")
         rows, records = [], []

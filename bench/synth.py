@@ -20,6 +20,7 @@ from records import record, write_records  # noqa: E402
 from training.synth.config import CameraConfig, SynthConfig  # noqa: E402
 from training.synth.writer import render_scene, render_split  # noqa: E402
 
+
 def cpu_seconds() -> float:
     """CPU time of this process and its finished children (contention-robust cost measure)."""
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -39,12 +39,14 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     && pip install -c /tmp/constraints.txt open3d
 
 # The service needs fcgf6d, model_store and service; training stays out of this image.
+# Every other package at the version of docker/requirements.lock.
+COPY docker/requirements.lock /tmp/requirements.lock
 COPY pyproject.toml README.md /src/
 COPY fcgf6d /src/fcgf6d
 COPY model_store /src/model_store
 COPY service /src/service
 RUN --mount=type=cache,target=/root/.cache/pip \
-    pip install -c /tmp/constraints.txt /src
+    pip install -c /tmp/constraints.txt -c /tmp/requirements.lock '/src[serve,icp]'
 
 # ---------------------------------------------------------------------------------------------
 FROM ${BASE_IMAGE} AS runtime

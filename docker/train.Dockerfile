@@ -37,12 +37,14 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     fi \
     && pip install -c /tmp/constraints.txt open3d
 
+# Every other package at the version of docker/requirements.lock.
+COPY docker/requirements.lock /tmp/requirements.lock
 COPY pyproject.toml README.md /src/
 COPY fcgf6d /src/fcgf6d
 COPY model_store /src/model_store
 COPY training /src/training
 RUN --mount=type=cache,target=/root/.cache/pip \
-    pip install -c /tmp/constraints.txt /src
+    pip install -c /tmp/constraints.txt -c /tmp/requirements.lock '/src[train]'
 
 # ---------------------------------------------------------------------------------------------
 FROM ${BASE_IMAGE} AS runtime

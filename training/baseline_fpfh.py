@@ -5,8 +5,14 @@ Used by `bench/accuracy.py` on the same frames and model points as the learned e
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import open3d as o3d
+
+from fcgf6d.optional import open3d
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 __all__ = ["fpfh_pose"]
 
@@ -14,6 +20,7 @@ __all__ = ["fpfh_pose"]
 def _cloud_with_fpfh(
     points_mm: np.ndarray, voxel_mm: float, outwards: bool
 ) -> tuple[o3d.geometry.PointCloud, o3d.pipelines.registration.Feature]:
+    o3d = open3d()
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_mm.astype(np.float64)))
     cloud = cloud.voxel_down_sample(voxel_mm)
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel_mm, max_nn=30))
@@ -48,6 +55,7 @@ def fpfh_pose(
     """
     if len(model_points_mm) < 10 or len(scene_points_mm) < 10:
         return np.eye(3), np.zeros(3), 0.0
+    o3d = open3d()
     o3d.utility.random.seed(seed)
     reg = o3d.pipelines.registration
     source, source_fpfh = _cloud_with_fpfh(model_points_mm, voxel_mm, outwards=True)

@@ -5,11 +5,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import open3d as o3d
+
+from ..optional import open3d
 
 __all__ = ["IcpResult", "refine_icp", "facing_camera"]
-
-_reg = o3d.pipelines.registration
 
 
 class IcpResult(NamedTuple):
@@ -88,6 +87,8 @@ def refine_icp(
     if len(near) < 3 or len(src) < 3:
         return IcpResult(rot, trans, 0.0, 0.0)
 
+    o3d = open3d()  # imported here: serving without ICP never loads Open3D
+    _reg = o3d.pipelines.registration
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near))
     target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius_mm, max_nn=30))
     target.orient_normals_towards_camera_location(np.zeros(3))

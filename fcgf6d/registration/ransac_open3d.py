@@ -3,19 +3,22 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 
+from ..optional import open3d
 from .config import RegistrationConfig
 from .ransac_torch import required_iterations
 
-__all__ = ["ransac_open3d"]
+if TYPE_CHECKING:
+    import open3d as o3d
 
-_reg = o3d.pipelines.registration
+__all__ = ["ransac_open3d"]
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    o3d = open3d()
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
 
 
@@ -44,6 +47,8 @@ def ransac_open3d(
     k = pairs.shape[0]
     if k < 3:
         return np.eye(4), False, 0
+    o3d = open3d()  # imported here: the torch backend, the service's, never loads Open3D
+    _reg = o3d.pipelines.registration
     o3d.utility.random.seed(cfg.seed)
     result = _reg.registration_ransac_based_on_correspondence(
         _cloud(src_points),

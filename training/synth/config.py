@@ -18,7 +18,7 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     @model_validator(mode="after")
-    def _ranges_ordered(self) -> "_Strict":
+    def _ranges_ordered(self) -> _Strict:
         for name, value in self:
             if isinstance(value, tuple) and len(value) == 2 and all(isinstance(v, (int, float)) for v in value):
                 if value[0] > value[1]:
@@ -42,12 +42,12 @@ class CameraConfig(_Strict):
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
     @classmethod
-    def from_bop_json(cls, path: str | Path) -> "CameraConfig":
+    def from_bop_json(cls, path: str | Path) -> CameraConfig:
         """Read a BOP ``camera.json`` (fx, fy, cx, cy, width, height)."""
         data = json.loads(Path(path).read_text())
         return cls(**{k: data[k] for k in ("width", "height", "fx", "fy", "cx", "cy")})
 
-    def scaled(self, width: int, height: int) -> "CameraConfig":
+    def scaled(self, width: int, height: int) -> CameraConfig:
         """The same field of view at another resolution (for small test renders)."""
         sx, sy = width / self.width, height / self.height
         return CameraConfig(width=width, height=height, fx=self.fx * sx, fy=self.fy * sy,

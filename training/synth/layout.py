@@ -5,15 +5,19 @@ World frame: z up, the table top is the plane z = 0, the objects' cluster is nea
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import open3d as o3d
 
 from fcgf6d.objects import ObjectModel
+from fcgf6d.optional import open3d
 from training.synth.config import LayoutConfig
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 __all__ = ["Instance", "Layout", "Part", "procedural_texture", "random_rotation", "sample_layout"]
 
@@ -76,7 +80,7 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     ])
 
 
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+def _axis_angle(axis: Sequence[float] | np.ndarray, angle: float) -> np.ndarray:
     R, _ = cv2.Rodrigues(np.asarray(axis, np.float64).reshape(3) * angle)
     return R
 
@@ -135,6 +139,7 @@ def _distractor(rng: np.random.Generator, cfg: LayoutConfig) -> tuple[np.ndarray
     """A random box, sphere or cylinder (vertices mm, faces), centred in xy, resting on z = 0."""
     size = lambda: rng.uniform(*cfg.distractor_size_mm)  # noqa: E731
     kind = rng.choice(["box", "sphere", "cylinder"])
+    o3d = open3d()
     if kind == "box":
         mesh = o3d.geometry.TriangleMesh.create_box(size(), size(), size() * rng.uniform(0.3, 1.0))
     elif kind == "sphere":
@@ -171,7 +176,7 @@ def _room(rng: np.random.Generator, cfg: LayoutConfig, reach_mm: float) -> list[
     sx, sy = rng.uniform(*cfg.table_size_mm, size=2)
     ox, oy = rng.uniform(-0.2, 0.2, size=2) * [sx, sy]
     thick = 30.0
-    box = o3d.geometry.TriangleMesh.create_box(sx, sy, thick)
+    box = open3d().geometry.TriangleMesh.create_box(sx, sy, thick)
     bv, bf = _mesh_arrays(box)
     bv += [ox - sx / 2, oy - sy / 2, -thick]
     table_tex = procedural_texture(rng)

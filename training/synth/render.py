@@ -8,18 +8,20 @@ instance's projected bounding box.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 
 from fcgf6d.objects import surface_colors
+from fcgf6d.optional import open3d
 from training.synth.config import CameraConfig, DepthNoiseConfig, ViewConfig
 from training.synth.depth_noise import kinect_depth
 from training.synth.layout import Layout, Part
 
-__all__ = ["Frame", "InstanceView", "SceneRenderer", "ViewParams", "look_at", "sample_view"]
+if TYPE_CHECKING:
+    import open3d as o3d
 
-_INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
+__all__ = ["Frame", "InstanceView", "SceneRenderer", "ViewParams", "look_at", "sample_view"]
 
 
 @dataclass(frozen=True)
@@ -111,7 +113,7 @@ def _bbox(mask: np.ndarray) -> list[int]:
 
 def _scene(parts: list[Part], nthreads: int) -> o3d.t.geometry.RaycastingScene:
     """A scene whose geometry id i is parts[i]."""
-    scene = o3d.t.geometry.RaycastingScene(nthreads=nthreads)
+    scene = open3d().t.geometry.RaycastingScene(nthreads=nthreads)
     for i, part in enumerate(parts):
         gid = scene.add_triangles(part.vertices_w.astype(np.float32), part.faces.astype(np.uint32))
         if gid != i:
@@ -127,6 +129,9 @@ class SceneRenderer:
         self.layout, self.camera, self.depth_cfg = layout, camera, depth_cfg
         self.shadows, self.nthreads = shadows, nthreads
         self.K = camera.K
+        # Open3D is imported by the first renderer, not by importing this module.
+        self._o3d = open3d()
+        self._invalid = self._o3d.t.geometry.RaycastingScene.INVALID_ID
         self._scene = _scene(layout.parts, nthreads)
         self._shadow_scene = _scene([p for p in layout.parts if p.casts_shadow], nthreads)
         self._instance_scenes: dict[int, o3d.t.geometry.RaycastingScene] = {}
@@ -156,7 +161,7 @@ class SceneRenderer:
         # R_w_c @ d for each row. einsum, not matmul: multithreaded OpenBLAS is ~50x slower on
         # (N, 3) @ (3, 3) on a busy 2-core machine.
         np.einsum("nc,cd->nd", dirs, view.R_c_w.astype(np.float32), out=dirs_w)
-        out = scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
+        out = scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         return {k: v.numpy() for k, v in out.items()}, dirs_w, eye
 
     def _full_mask(self, idx: int, view: ViewParams) -> tuple[np.ndarray, list[int] | None]:
@@ -180,7 +185,7 @@ class SceneRenderer:
                 return mask, bbox
             window = (slice(r0, r1 + 1), slice(c0, c1 + 1))
         hits, _, _ = self._cast(self._instance_scenes[idx], view, window)
-        mask[window] = (hits["geometry_ids"] != _INVALID).reshape(mask[window].shape)
+        mask[window] = (hits["geometry_ids"] != self._invalid).reshape(mask[window].shape)
         return mask, bbox
 
     def _shade(self, hits: dict[str, np.ndarray], hit: np.ndarray, dirs_w: np.ndarray, eye: np.ndarray,
@@ -206,6 +211,7 @@ class SceneRenderer:
                 albedo[sel] = part.solid
             else:
                 tex = part.planar  # (S, S, 3), S a power of two: tile by masking the texel index
+                assert tex is not None, "a part has a model, a solid colour or a planar texture"
                 size = tex.shape[0]
                 scale = (part.planar_basis.T * (size / part.tile_mm)).astype(np.float32)
                 texel = (np.einsum("nc,cd->nd", points[sel], scale) + np.float32(2**20)).astype(np.int32)  # offset: truncate >= 0
@@ -223,7 +229,7 @@ class SceneRenderer:
         if lit.size and self.shadows:
             origins = points[lit] + face_n[lit]  # 1 mm off the surface against self-shadowing
             rays = np.concatenate([origins, np.broadcast_to(light, origins.shape)], axis=1)
-            shadowed = self._shadow_scene.test_occlusions(o3d.core.Tensor(rays), nthreads=self.nthreads).numpy()
+            shadowed = self._shadow_scene.test_occlusions(self._o3d.core.Tensor(rays), nthreads=self.nthreads).numpy()
             lambert[lit[shadowed]] = 0.0
         gain = (view.ambient + view.diffuse * lambert)[:, None] * view.tint.astype(np.float32)
         cos_inc = np.abs(np.einsum("nc,nc->n", face_n, d)) * take(self._inv_ray_norm)
@@ -233,7 +239,7 @@ class SceneRenderer:
         """Render one view: RGB with shading and noise, Kinect-like depth, and per-instance ground truth."""
         h, w = self.camera.height, self.camera.width
         hits, dirs_w, eye = self._cast(self._scene, view)
-        hit = hits["geometry_ids"] != _INVALID
+        hit = hits["geometry_ids"] != self._invalid
         colour, cos_inc = self._shade(hits, hit, dirs_w, eye, view)
         image = np.empty((h * w, 3), np.float32)
         image[:] = view.background
