@@ -14,6 +14,10 @@ Fixtures:
     live_server        factory: live_server(**settings) -> context manager yielding a LiveServer.
     service_server     one LiveServer on model_store_root per test module (do not reload it).
     pose_errors        compare poses with ground truth: pose_errors(poses, frame, catalogue) -> list.
+    wait_until         wait_until(predicate, timeout_s, what): poll until true, else fail (no sleeps).
+
+Tiers: every test module sets one of the markers unit / model / server / deploy (checked at
+collection); `slow` marks tests over ~4 s. `make test` runs all, `make test-fast` the fast units.
 """
 
 from __future__ import annotations
@@ -41,6 +45,35 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     rather than skipping half the tests."""
     if not LMO_MODELS.is_dir():
         raise pytest.UsageError(f"LM-O models not found at {LMO_MODELS}: lay out ../shared beside the repository or set FCGF6D_SHARED")
+
+
+TIERS = ("unit", "model", "server", "deploy")  # pyproject.toml [tool.pytest.ini_options] markers
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Every test belongs to exactly one tier (`pytestmark = pytest.mark.unit` in its module), so
+    `make test-fast` (`-m "unit and not slow"`) cannot silently drop a new test module."""
+    for item in items:
+        tiers = sorted({mark.name for mark in item.iter_markers() if mark.name in TIERS})
+        if len(tiers) != 1:
+            raise pytest.UsageError(f"{item.nodeid}: needs exactly one tier marker of {TIERS}, has {tiers}")
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 30.0, what: str = "condition",
+               poll_s: float = 0.05) -> None:
+    """Return as soon as `predicate()` is true; fail naming `what` after `timeout_s` seconds.
+    Tests wait for the state they need instead of sleeping a guessed time."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+@pytest.fixture(scope="session", name="wait_until")
+def wait_until_fixture() -> Callable[..., None]:
+    """`wait_until(predicate, timeout_s=30, what="...")`, as a fixture for test modules."""
+    return wait_until
 
 # The tiny test network: 2 x 75k parameters, a 20 ms CPU pass on a 3,000-voxel scene.
 TINY_UNET = dict(
@@ -283,12 +316,7 @@ class LiveServer:
         }
 
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float = 30.0, what: str = "condition") -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate():
-                return
-            time.sleep(0.05)
-        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        wait_until(predicate, timeout_s, what)
 
     def is_ready(self) -> bool:
         import httpx

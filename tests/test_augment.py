@@ -14,6 +14,8 @@ from training.augment import (
     erasing_centre,
 )
 
+pytestmark = pytest.mark.unit
+
 
 def _hsv(colors: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(colors[:, None, :], np.float32), cv2.COLOR_RGB2HSV)[:, 0]

@@ -19,6 +19,8 @@ import pytest
 
 from paths import LMO_MODELS
 
+pytestmark = pytest.mark.model
+
 REPO = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("bench_records", REPO / "bench" / "records.py")
 assert _spec is not None and _spec.loader is not None

@@ -16,6 +16,8 @@ from training.synth.config import CameraConfig, LayoutConfig, SynthConfig
 from training.synth.writer import render_scene, render_split
 from paths import LMO_MODELS
 
+pytestmark = pytest.mark.unit
+
 LMO = LMO_MODELS
 OBJECTS = [1, 6, 9, 10]
 SEED = 11

@@ -1,8 +1,10 @@
-"""The bundled model (`model_store/bundled`, lmo@production) is valid, small, and finds poses.
+"""Production (`lmo@production` in `model_store/bundled`) by its properties, whatever version it is.
 
-The accuracy check renders fresh frames with a seed used by no training, calibration or test
-split, and runs the estimator the service uses with the ground-truth boxes as detection prior
-(the setting the bundled model was trained and calibrated for).
+Nothing here names an old version or an exact number of one: retraining, republishing with a new
+confidence model, or pruning old versions from the store keeps this module green as long as
+production still does its job. The frames are rendered fresh with seeds used by no training,
+calibration or test split, and the estimator is the one the service runs, with the checkpoint's
+own settings and the ground-truth visible boxes as detections (what the model is calibrated for).
 """
 
 from __future__ import annotations
@@ -17,8 +19,15 @@ from model_store import ModelStore, default_root
 from paths import LMO_MODELS
 from training.evaluate import gt_box, load_bundle_from_store
 
+pytestmark = pytest.mark.model
+
 REF = "lmo@production"
-FRESH_SEED = 4242  # training 500, calibration 2000, held-out test 1000
+FRESH_SEED = 4242  # training 500-503, calibration 2000, held-out test 1000
+ABSENT_SEED = 4243
+MIN_FOUND = 0.85  # share of boxed instances (visib >= 0.5) within 0.1 d; lmo@12: 30 of 31
+MIN_CONFIDENT_RIGHT = 0.9  # share of poses at or above the threshold that are right; lmo@12: 1.0
+MAX_ABSENT_CONFIDENT = 0.25  # share of absent-object poses at or above the threshold; lmo@12: 3 of 32
+PRESENT = (1, 5, 6, 9)  # the objects of the absent-object frames; 8, 10, 11, 12 are never in them
 
 
 @pytest.fixture(scope="module")
@@ -26,15 +35,26 @@ def bundle():
     return load_bundle_from_store(ModelStore(default_root()), REF, "cpu")
 
 
-def test_bundled_store_verifies_and_is_small() -> None:
+@pytest.fixture(scope="module")
+def production(bundle) -> PoseEstimator:
+    """The estimator as the service builds it: the checkpoint's tuned settings over the defaults."""
+    return PoseEstimator(bundle)
+
+
+def test_production_verifies_is_small_and_says_how_it_was_made() -> None:
     store = ModelStore(default_root())
     manifest = store.verify(REF)
     assert manifest["name"] == "lmo"
     assert sum(f["size"] for f in manifest["files"].values()) < 50 * 2**20
-    # The manifest says how to reproduce it and how good it was on the held-out split.
+    # How to reproduce it, and how good it was on the held-out split.
     assert "training.train" in manifest["training"]["command"] and "training.publish" in manifest["command"]
-    assert manifest["metrics"]["summary"]["ADD(S)-0.1d"] > 0
-    assert manifest["confidence"]["calibration"]["samples"] > 0
+    assert manifest["metrics"]["split"] != manifest["confidence"]["calibration"]["split"]
+    assert manifest["metrics"]["summary"]["ADD(S)-0.1d"] >= MIN_FOUND
+    calibration = manifest["confidence"]["calibration"]
+    assert calibration["samples"] > calibration["positives"] > 0 and calibration["absent_object_negatives"] > 0
+    assert 0.0 < manifest["confidence"]["threshold"] < 1.0
+    # Production serves full-resolution crops on measured depth, as its networks were trained.
+    assert (manifest["preprocess"]["crop_resolution"], manifest["preprocess"]["measured_depth"]) == ("full", "kept")
 
 
 @pytest.fixture(scope="module")
@@ -48,16 +68,11 @@ def fresh_frames() -> list:
     return [frame for scene_id in range(8) for frame in render_scene(catalogue, cfg, FRESH_SEED, scene_id, nthreads=1)]
 
 
-def _solve_instances(bundle, estimator: PoseEstimator, frame, pad: float = 0.0) -> list[tuple[bool, float | None]]:
-    """(ADD(S) < 0.1 d, confidence; None without a pose) for each instance (visib >= 0.5) of `frame`, each solved in
-    its own box: the ground-truth visible box, widened by `pad` x its size on every side."""
+def _solve_instances(bundle, estimator: PoseEstimator, frame) -> list[tuple[bool, float | None]]:
+    """(ADD(S) < 0.1 d, confidence; None without a pose) for each instance (visib >= 0.5) of
+    `frame`, each solved in its ground-truth visible box."""
     instances = [i for i in frame.instances if i.visib_fract >= 0.5]
-    height, width = frame.depth_mm.shape
-    detections = []
-    for inst in instances:
-        x, y, w, h = gt_box(np.asarray(inst.mask_visib))
-        x0, y0 = max(0.0, x - pad * w), max(0.0, y - pad * h)
-        detections.append(Detection(inst.obj_id, (x0, y0, min(width, x + w + pad * w) - x0, min(height, y + h + pad * h) - y0)))
+    detections = [Detection(inst.obj_id, gt_box(np.asarray(inst.mask_visib))) for inst in instances]
     scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections)
     feats = estimator.scene_features([scene])[0]
     results = []
@@ -73,46 +88,96 @@ def _solve_instances(bundle, estimator: PoseEstimator, frame, pad: float = 0.0) 
     return results
 
 
-def test_recentred_crops_recover_objects_a_wide_box_pulls_the_crop_off(fresh_frames) -> None:
-    """`lmo@9` re-centres each detection crop on its first pose (`recentre`). Boxes widened by
-    30 % per side hold more background, which pulls the box median, and so the crop, off the
-    object; the second crop, centred on the posed model as in training, finds more of them.
-    (Production's networks were trained on jittered crops and leave `recentre` off.)"""
-    bundle = load_bundle_from_store(ModelStore(default_root()), "lmo@9", "cpu")
-    assert PoseEstimator(bundle).cfg.recentre
-    estimators = {
-        name: PoseEstimator(bundle, EstimatorConfig(recentre=name == "recentre", fallback=False)) for name in ("recentre", "plain")
-    }
-    rates = {
-        name: float(np.mean([ok for frame in fresh_frames for ok, _ in _solve_instances(bundle, est, frame, pad=0.3)]))
-        for name, est in estimators.items()
-    }
-    # Measured 28 vs 26 of the 31 instances with lmo@8's networks (no fallback crops either way).
-    assert rates["recentre"] > rates["plain"], rates
+@pytest.fixture(scope="module")
+def production_results(bundle, production, fresh_frames) -> list[tuple[bool, float | None]]:
+    return [r for frame in fresh_frames for r in _solve_instances(bundle, production, frame)]
 
 
-def test_fallback_crops_only_ever_replace_doubtful_poses_with_more_confident_ones(bundle, fresh_frames) -> None:
-    """Production falls back (`fallback`): a crop whose pose is below the calibrated threshold is
-    searched again at other centres. Every confident pose is the one found without it, no
-    confidence drops, no right pose turns wrong, and doubtful ones become confident."""
-    production = PoseEstimator(bundle)
-    assert production.cfg.fallback
+@pytest.mark.slow
+def test_production_finds_boxed_objects_within_a_tenth_of_their_diameter(production_results) -> None:
+    """On fresh renders production poses most boxed instances within 0.1 d (ADD(S))."""
+    found = [ok for ok, _ in production_results]
+    assert len(found) >= 25, "the fresh frames hold at least 25 instances at visib >= 0.5"
+    assert np.mean(found) >= MIN_FOUND, f"{sum(found)} of {len(found)} within 0.1 d"
+
+
+def test_confident_poses_are_right_and_the_confidence_ranks_them(production, production_results) -> None:
+    """A pose at or above the calibrated threshold is right nearly always, and right poses score
+    higher than wrong ones on average (when production gets any wrong)."""
+    threshold = production.instance_threshold
+    confident = [ok for ok, conf in production_results if conf is not None and conf >= threshold]
+    assert len(confident) >= 0.7 * len(production_results), "most right poses clear the threshold"
+    assert np.mean(confident) >= MIN_CONFIDENT_RIGHT, (threshold, production_results)
+    right = [conf for ok, conf in production_results if ok and conf is not None]
+    wrong = [conf for ok, conf in production_results if not ok and conf is not None]
+    assert min(right) >= 0.0 and max(right) <= 1.0
+    assert not wrong or np.mean(right) > np.mean(wrong), (right, wrong)
+
+
+@pytest.fixture(scope="module")
+def absent_frames() -> list:
+    """4 fresh frames holding only objects 1, 5, 6 and 9 (the other four are absent)."""
+    from training.synth.config import SynthConfig
+    from training.synth.writer import render_scene
+
+    catalogue = [o for o in load_catalogue(LMO_MODELS, names=LMO_NAMES) if o.id in PRESENT]
+    cfg = SynthConfig(frames_per_scene=1)
+    return [frame for scene_id in range(4) for frame in render_scene(catalogue, cfg, ABSENT_SEED, scene_id, nthreads=1)]
+
+
+@pytest.mark.slow
+def test_absent_objects_get_a_confidence_below_the_threshold(bundle, production, absent_frames) -> None:
+    """An object that is not in the frame, asked for in a present object's box (a detector's
+    confusion) or in the whole frame (no box), comes back below the calibrated threshold nearly
+    always: its answer is not an object."""
+    absent = [entry.id for entry in bundle.objects.values() if entry.id not in PRESENT]
+    assert absent, "the catalogue has objects outside the frames"
+    threshold = production.instance_threshold
+    confidences: list[float] = []
+    for index, frame in enumerate(absent_frames):
+        image = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+        inst = max(frame.instances, key=lambda i: i.visib_fract)
+        confused = [Detection(obj_id, gt_box(np.asarray(inst.mask_visib))) for obj_id in absent]
+        scene = production.prepare(image, confused, objects=absent)
+        feats = production.scene_features([scene])[0]
+        for det in confused:
+            poses, _, _ = production.solve(scene, feats, objects=[det.object_id], detections=[det])
+            confidences += [p.confidence for p in poses] or [0.0]
+        if index < 2:  # the whole-frame search costs a full network pass and V_S-point RANSAC
+            scene = production.prepare(image, [])
+            feats = production.scene_features([scene])[0]
+            for obj_id in absent:
+                poses, _, _ = production.solve(scene, feats, objects=[obj_id])
+                confidences += [p.confidence for p in poses] or [0.0]
+    assert len(confidences) == len(absent) * (len(absent_frames) + 2)
+    confident = sum(c >= threshold for c in confidences)
+    assert confident <= MAX_ABSENT_CONFIDENT * len(confidences), (threshold, confidences)
+    assert float(np.median(confidences)) < threshold / 2, confidences
+
+
+@pytest.mark.slow
+def test_fallback_crops_only_ever_replace_doubtful_poses_with_more_confident_ones(
+    bundle, production, fresh_frames, production_results
+) -> None:
+    """Where production falls back (`fallback`), a crop whose pose is below the threshold is
+    searched again at other centres: a confident pose is the one found without it, no confidence
+    drops, and no right pose turns wrong."""
+    if not production.cfg.fallback:
+        pytest.skip("production serves without fallback crops")
     without = PoseEstimator(bundle, EstimatorConfig(fallback=False))
-    on = [r for frame in fresh_frames for r in _solve_instances(bundle, production, frame)]
+    on = production_results
     off = [r for frame in fresh_frames for r in _solve_instances(bundle, without, frame)]
     threshold = production.instance_threshold
     assert len(on) == len(off) >= 25
-    raised = 0
+    checked_confident = 0
     for (ok_on, conf_on), (ok_off, conf_off) in zip(on, off):
         if conf_off is not None and conf_off >= threshold:
             assert (ok_on, conf_on) == (ok_off, conf_off)
+            checked_confident += 1
             continue
         assert conf_off is None or (conf_on is not None and conf_on >= conf_off)
         assert ok_on or not ok_off
-        raised += conf_on is not None and conf_on >= threshold
-    # Measured on these 31 instances: lmo@12 has two doubtful poses, 0.06 -> 0.11 (still doubtful)
-    # and 0.47 -> 0.71, 30 right either way; lmo@10 0.04 -> 0.15 and 0.33 -> 0.84, 29 right.
-    assert raised >= 1, (on, off)
+    assert checked_confident >= 0.7 * len(on)
 
 
 def test_extra_crops_keep_the_full_cloud_and_report_their_stages_only_when_on(bundle, fresh_frames) -> None:
@@ -132,43 +197,7 @@ def test_extra_crops_keep_the_full_cloud_and_report_their_stages_only_when_on(bu
             assert timings["recentre"] > 0.0
 
 
-def test_bundled_model_finds_poses_on_fresh_renders(bundle, fresh_frames) -> None:
-    """Production finds most poses on fresh renders, and its full-resolution crops do better than
-    crops of the frame's sample (what lmo@1-4 served) on the same frames and boxes."""
-    import dataclasses
-
-    sampled_bundle = dataclasses.replace(bundle, preprocess=bundle.preprocess.model_copy(update={"crop_resolution": "sampled"}))
-    estimators = {"full": PoseEstimator(bundle), "sampled": PoseEstimator(sampled_bundle)}
-    results = {mode: [r for frame in fresh_frames for r in _solve_instances(bundle, est, frame)] for mode, est in estimators.items()}
-    rate = {mode: float(np.mean([ok for ok, _ in found])) for mode, found in results.items()}
-    # Measured 0.97 (full, 30 of 31) with lmo@12; 0.94 (full) and 0.68 (sampled) on these 31 instances with lmo@8, 0.84 and 0.71 with
-    # lmo@7, 0.90 and 0.65 with lmo@6 (10,000 RANSAC hypotheses), 0.81 and 0.61 with lmo@5;
-    # random features give ~0.
-    assert len(results["full"]) >= 25 and rate["full"] >= MIN_SUCCESS, rate
-    assert rate["full"] > rate["sampled"], rate
-    good = [c for ok, c in results["full"] if ok]
-    bad = [c for ok, c in results["full"] if not ok and c is not None]
-    if good and bad:
-        assert np.mean(good) > np.mean(bad), "the confidence ranks correct poses above wrong ones"
-
-
-MIN_SUCCESS = 0.75  # production; a regression of about 5 of the 31 instances fails
-
-
-def test_older_versions_keep_the_preprocessing_their_metrics_were_measured_on(bundle) -> None:
-    """Manifests written before `crop_resolution` existed (lmo@1-4) serve crops of the frame's
-    V_S sample, and those before `measured_depth` (lmo@1-5) the smoothed depth, as their recorded
-    metrics and calibration were measured; production says "full" and "kept"."""
-    store = ModelStore(default_root())
-    assert "crop_resolution" not in store.verify("lmo@4")["preprocess"]
-    assert load_bundle_from_store(store, "lmo@4", "cpu").preprocess.crop_resolution == "sampled"
-    assert "measured_depth" not in store.verify("lmo@5")["preprocess"]
-    old = load_bundle_from_store(store, "lmo@5", "cpu").preprocess
-    assert (old.crop_resolution, old.measured_depth) == ("full", "smoothed")
-    assert store.verify(REF)["preprocess"]["measured_depth"] == "kept"
-    assert (bundle.preprocess.crop_resolution, bundle.preprocess.measured_depth) == ("full", "kept")
-
-
+@pytest.mark.slow
 def test_calibration_counts_absent_objects_as_negatives(bundle, tmp_path) -> None:
     """Calibration adds the whole-scene poses of the objects missing from each frame, all as
     negatives: without them the confidence never sees a pose laid over clutter."""
@@ -249,9 +278,9 @@ def test_republishing_a_version_keeps_its_networks_and_preprocessing(tmp_path, c
 
     for argv, message in [
         (["--from-version", "lmo@nosuch"], "nosuch"),
-        (["--from-version", "lmo@1", "--run", "runs/x"], "not allowed with"),
-        (["--from-version", "lmo@1", "--train-command", "x"], "--train-command"),
-        (["--from-version", "lmo@1", "--estimator", '{"hypotheses": 0}'], "hypotheses"),
+        (["--from-version", REF, "--run", "runs/x"], "not allowed with"),
+        (["--from-version", REF, "--train-command", "x"], "--train-command"),
+        (["--from-version", REF, "--estimator", '{"hypotheses": 0}'], "hypotheses"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, "--models", str(LMO_MODELS), "--store", str(tmp_path / "store")])

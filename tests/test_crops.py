@@ -11,6 +11,8 @@ from fcgf6d.crops import fallback_centres
 from fcgf6d.estimator import EstimatorConfig
 from fcgf6d.geometry import backproject
 
+pytestmark = pytest.mark.unit
+
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 BOX = (300.0, 200.0, 40.0, 40.0)  # x, y, w, h
 

@@ -16,6 +16,8 @@ from training.data import InfiniteDrawSampler
 from training.tiny import render_tiny_samples, tiny_config
 from paths import LMO_MODELS
 
+pytestmark = pytest.mark.unit
+
 MODELS = LMO_MODELS
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -35,6 +35,8 @@ from deploy_util import (
     unmet_dependencies,
 )
 
+pytestmark = pytest.mark.deploy
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 DASHBOARD = DOCKER / "grafana" / "dashboards" / "pose-service.json"

@@ -11,6 +11,8 @@ import pytest
 from training.diagnose import compare_variants, main
 from training.evaluate import PoseRecord
 
+pytestmark = pytest.mark.unit
+
 
 def _record(obj_id: int, success: bool, confidence: float, scene_id: int = 0) -> PoseRecord:
     return PoseRecord(scene_id, 0, obj_id, 1.0, True, 1.0, 1.0, success, 5.0, 1.0, confidence, 0.5, 1.0)
@@ -32,6 +34,7 @@ def test_retry_policy_takes_the_most_confident_answer_only_where_the_base_doubts
         compare_variants({"other": other}, 0.5)
 
 
+@pytest.mark.slow
 def test_diagnose_cli_on_a_rendered_split(one_frame_split: Path, tmp_path: Path) -> None:
     out = tmp_path / "diagnose.json"
     variants = {"same": {}, "seed1": {"seed": 1, "ransac_iterations": 500}}

@@ -20,6 +20,8 @@ from fcgf6d.nets import UNetConfig, build_unet
 from fcgf6d.objects import LMO_NAMES, load_catalogue, sample_surface
 from paths import LMO_MODELS
 
+pytestmark = pytest.mark.unit
+
 FEATURE_DIM = 32
 
 
@@ -95,6 +97,7 @@ def _errors(poses, frame, bundle, obj_id):
     ]
 
 
+@pytest.mark.slow
 def test_several_instances_are_all_found(scene) -> None:
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(0))
@@ -138,6 +141,7 @@ def test_object_not_in_view_gets_a_low_confidence(scene) -> None:
     assert poses and poses[0].confidence > estimator.instance_threshold
 
 
+@pytest.mark.slow
 def test_verifying_several_hypotheses_never_lowers_the_confidence(scene) -> None:
     """hypotheses=8 draws the same hypotheses as hypotheses=1 (same seed) and more, and keeps
     the most confident of its distinct best ones: on this frame no object loses confidence."""
@@ -157,6 +161,7 @@ def test_verifying_several_hypotheses_never_lowers_the_confidence(scene) -> None
     assert np.mean([e < 0.1 * bundle.objects[p.object_id].diameter_mm for e, p in zip(errors, verified)]) >= 0.75
 
 
+@pytest.mark.slow
 def test_objects_solved_in_threads_give_the_serial_answer(scene) -> None:
     """solve_threads=3 searches the objects concurrently: the same poses (to the rounding of
     multi-threaded reductions), confidences and not-found list as one thread, in the same order,

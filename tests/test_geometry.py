@@ -7,6 +7,8 @@ import pytest
 
 from fcgf6d.geometry import backproject, fill_depth_holes, intrinsics_matrix, sample_indices, transform_points, voxelize
 
+pytestmark = pytest.mark.unit
+
 K = intrinsics_matrix(500.0, 400.0, 32.0, 24.0)
 
 

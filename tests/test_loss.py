@@ -9,6 +9,8 @@ import torch
 from training.config import LossConfig
 from training.loss import LossPair, compute_loss, hardest_contrastive_loss, infonce_loss
 
+pytestmark = pytest.mark.unit
+
 
 def _pair(feats_o: torch.Tensor, feats_s: torch.Tensor, n: int, radius: float = 5.0, seed: int = 0) -> LossPair:
     """n object points, the scene holds the same points moved by a pose, matched i <-> i."""

@@ -7,6 +7,8 @@ import torch
 
 from fcgf6d.matching import mutual_nearest, nearest_neighbours, pair_distances
 
+pytestmark = pytest.mark.unit
+
 
 def _features(
     m: int, n: int, f: int, seed: int, dtype: torch.dtype = torch.float64

@@ -14,6 +14,8 @@ from fcgf6d.metrics import (
     rre_deg, rte_mm, score_pose,
 )
 
+pytestmark = pytest.mark.unit
+
 
 def rot(axis: list[float], deg: float) -> np.ndarray:
     R, _ = cv2.Rodrigues(np.asarray(axis, np.float64) / np.linalg.norm(axis) * np.deg2rad(deg))

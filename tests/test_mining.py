@@ -8,6 +8,8 @@ import torch
 
 from training.mining import cloud_diameter, hardest_negatives, mine_positives, safety_radii
 
+pytestmark = pytest.mark.unit
+
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))

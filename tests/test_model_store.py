@@ -27,6 +27,8 @@ from model_store import (
 )
 from model_store.names import MANIFEST_NAME
 
+pytestmark = pytest.mark.unit
+
 REPO = Path(__file__).resolve().parents[1]
 OBJECTS = [{"id": 1, "name": "ape", "diameter_mm": 102.1, "symmetric": False, "symmetries_discrete": []}]
 
@@ -199,6 +201,7 @@ def test_publish_killed_while_writing_leaves_no_version(store: ModelStore, tmp_p
     assert not stale.exists()
 
 
+@pytest.mark.slow
 def test_publisher_killed_at_random_times_leaves_store_valid(store: ModelStore) -> None:
     rng = np.random.default_rng(7)
     for _ in range(5):
@@ -551,6 +554,7 @@ def test_cli_output_into_a_closed_pipe_is_not_an_error() -> None:
     assert proc.returncode == 0 and b"Traceback" not in proc.stderr, proc.stderr
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path: Path) -> None:
     root = tmp_path / "store"
     src = tmp_path / "src"

@@ -9,6 +9,8 @@ import torch
 from fcgf6d.features import compute_features, make_sparse_batch
 from fcgf6d.nets import FeaturePair, UNetConfig, build_unet, count_parameters
 
+pytestmark = pytest.mark.unit
+
 # A tiny network so that whole-network tests run in a fraction of a second.
 TINY = UNetConfig(
     arch="custom",

@@ -14,6 +14,8 @@ from fcgf6d.objects import LMO_NAMES, load_catalogue, sample_surface, symmetry_t
 from fcgf6d.ply import read_ply
 from paths import HOPE_MODELS, LMO_MODELS
 
+pytestmark = pytest.mark.unit
+
 LMO = LMO_MODELS
 HOPE = HOPE_MODELS
 

@@ -35,6 +35,8 @@ from fcgf6d.registration.residuals import hypothesis_coefficients, residual_feat
 from fcgf6d.registration.sampling import compatible_triples
 from paths import LMO_MODELS
 
+pytestmark = pytest.mark.unit
+
 K_LMO = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 BACKENDS = ["torch", "open3d"]
 

@@ -17,6 +17,8 @@ from paths import LMO_MODELS
 from training.samples import convert_split, load_frame, load_objects, read_meta
 from training.tiny import render_tiny_samples
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.fixture(scope="module")
 def kept(tmp_path_factory: pytest.TempPathFactory) -> Path:

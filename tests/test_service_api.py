@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+pytestmark = pytest.mark.server
+
 REPO = Path(__file__).resolve().parents[1]
 
 STAGES = ("decode", "preprocess", "network", "registration", "total")

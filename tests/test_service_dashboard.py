@@ -8,6 +8,9 @@ import httpx
 from prometheus_client.parser import text_string_to_metric_families
 
 from deploy_util import dashboard_metric_names
+import pytest
+
+pytestmark = pytest.mark.server
 
 DASHBOARD = Path(__file__).resolve().parents[1] / "docker" / "grafana" / "dashboards" / "pose-service.json"
 

@@ -11,6 +11,8 @@ import httpx
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.server
+
 MIB = 1 << 20
 
 

@@ -9,6 +9,9 @@ import time
 import httpx
 
 from model_store import STORE_KEYS, ModelStore
+import pytest
+
+pytestmark = pytest.mark.server
 
 
 def _reloads(server, result: str) -> float:

@@ -17,6 +17,8 @@ from pydantic import ValidationError
 
 from service.settings import MIB, Settings, parse_cli
 
+pytestmark = pytest.mark.server
+
 REPO = Path(__file__).resolve().parents[1]
 
 

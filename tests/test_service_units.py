@@ -18,6 +18,8 @@ from service.multipart import FormPart, is_multipart, read_multipart
 from service.overlay import draw_overlay, object_colour, project_points
 from service.warmup import synthetic_frame
 
+pytestmark = pytest.mark.unit
+
 
 def _part(name: str, text: str | bytes) -> FormPart:
     return FormPart(name, text.encode() if isinstance(text, str) else text)

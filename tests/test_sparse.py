@@ -22,6 +22,8 @@ from fcgf6d.sparse import (
 )
 from fcgf6d.sparse import functional, kernel_map
 
+pytestmark = pytest.mark.unit
+
 GRID = 8
 
 

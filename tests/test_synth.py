@@ -20,6 +20,8 @@ from training.synth.render import look_at
 from training.synth.writer import render_scene, render_split
 from paths import LMO_MODELS
 
+pytestmark = pytest.mark.unit
+
 LMO = LMO_MODELS
 
 
@@ -136,6 +138,7 @@ def test_kinect_depth_noise_model() -> None:
         kinect_depth(z, cos[:10], cfg, np.random.default_rng(0))
 
 
+@pytest.mark.slow
 def test_split_is_deterministic_and_complete(tmp_path: Path) -> None:
     cfg = small_config()
     a = render_split(LMO, tmp_path / "a", scenes=2, seed=3, cfg=cfg, object_ids=[1, 5, 9], progress=False)

@@ -17,6 +17,8 @@ from training.trainer import learning_rate, run_training
 from training.train import parse_overrides
 from paths import LMO_MODELS
 
+pytestmark = pytest.mark.unit
+
 MODELS = LMO_MODELS
 
 
@@ -52,6 +54,7 @@ def test_training_lowers_the_loss_and_raises_the_correct_match_share(tiny_sample
     assert all(torch.equal(v, want[k]) for k, v in model.scene_net.state_dict().items())
 
 
+@pytest.mark.slow
 def test_hardest_contrastive_trains_too(tiny_samples: Path, tmp_path: Path) -> None:
     torch.set_num_threads(1)
     cfg = tiny_config(tiny_samples, max_steps=15, loss__kind="hardest_contrastive",
@@ -62,6 +65,7 @@ def test_hardest_contrastive_trains_too(tiny_samples: Path, tmp_path: Path) -> N
     assert train_log[0]["positives"] > 0 and train_log[0]["neg_obj"] > 0
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_saved_step(tiny_samples: Path, tmp_path: Path) -> None:
     torch.set_num_threads(1)
     cfg = tiny_config(tiny_samples, max_steps=6, log__checkpoint_every=3, data__val_dir=None,

@@ -8,6 +8,8 @@ import torch
 
 from training.validation import chance_share, correct_match_share
 
+pytestmark = pytest.mark.unit
+
 
 def _object_half_seen() -> tuple[np.ndarray, np.ndarray]:
     """8 object points in the camera frame; the scene holds the first 4 (the side it sees)."""
