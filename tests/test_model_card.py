@@ -66,10 +66,22 @@ def test_an_edited_archive_copy_is_refused(tmp_path: Path) -> None:
         collect_manifests(ModelStore(tmp_path / "empty"), history)
 
 
-def test_check_reports_a_stale_card(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_check_reports_a_stale_card_and_writing_archives_new_versions(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--check` changes nothing; writing the card first archives the store's versions the
+    history lacks (a new publish), verbatim."""
+    history = tmp_path / "history"
+    shutil.copytree(DEFAULT_HISTORY, history)
+    newest = max(ModelStore(default_root()).list_versions("lmo"))
+    (history / f"lmo@{newest}.json").unlink()
     out = tmp_path / "card.md"
     out.write_text("# old\n")
-    assert main(["--out", str(out), "--check"]) == 1
+    assert main(["--out", str(out), "--history", str(history), "--check"]) == 1
     assert "stale" in capsys.readouterr().err
-    assert main(["--out", str(out)]) == 0
-    assert main(["--out", str(out), "--check"]) == 0
+    assert not (history / f"lmo@{newest}.json").exists()
+    assert main(["--out", str(out), "--history", str(history)]) == 0
+    assert f"archived lmo@{newest}" in capsys.readouterr().out
+    assert (history / f"lmo@{newest}.json").read_bytes() == (DEFAULT_HISTORY / f"lmo@{newest}.json").read_bytes()
+    assert main(["--out", str(out), "--history", str(history), "--check"]) == 0
+    assert out.read_text() == DEFAULT_OUT.read_text()

@@ -9,7 +9,8 @@ way, so an edited copy is refused), and writes one page: intended use and limits
 per-object held-out metrics, and one table row per version (date, parent, training data and
 steps, run-time settings, held-out ADD(S)-0.1d / ADD-S AUC / ms per object, calibration).
 `<history>/notes.json` holds one hand-written sentence or two per version (`{"lmo@3": "..."}`).
-`--check` exits 1 when the committed card differs from the generated one.
+Writing the card first archives any store version the history lacks (after a publish: `make
+card`, then commit both). `--check` writes nothing and exits 1 when the card is stale.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from model_store import ModelStore, default_root
+from model_store import MANIFEST_NAME, ModelStore, default_root
 from model_store.manifest import parse_manifest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -232,6 +233,21 @@ def render_card(manifests: dict[str, dict[int, dict[str, Any]]], aliases: dict[s
     return "\n".join(lines)
 
 
+def archive_new_versions(store: ModelStore, history: Path) -> list[str]:
+    """Copy each store version's manifest that `history` lacks into it, verbatim; return the refs.
+    (The archive keeps a version's row in the card after it is pruned from the store.)"""
+    history.mkdir(parents=True, exist_ok=True)
+    added = []
+    for name in store.list_models():
+        for version in store.list_versions(name):
+            target = history / f"{name}@{version}.json"
+            if not target.exists():
+                store.read_manifest(f"{name}@{version}")  # integrity first: never archive a damaged manifest
+                target.write_bytes((store.resolve(f"{name}@{version}").path / MANIFEST_NAME).read_bytes())
+                added.append(f"{name}@{version}")
+    return added
+
+
 def build_card(root: Path, history: Path | None) -> str:
     """The card for the store at `root` plus the archive `history` (see the module docstring)."""
     store = ModelStore(root)
@@ -249,7 +265,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--check", action="store_true", help="exit 1 if --out differs from the generated card")
     args = parser.parse_args(argv)
-    card = build_card(args.root if args.root is not None else default_root(), args.history)
+    root = args.root if args.root is not None else default_root()
+    if not args.check:
+        for ref in archive_new_versions(ModelStore(root), args.history):
+            print(f"archived {ref} in {args.history}")
+    card = build_card(root, args.history)
     if args.check:
         current = args.out.read_text() if args.out.is_file() else ""
         if current != card:
