@@ -13,7 +13,7 @@ import math
 
 import torch
 
-__all__ = ["mutual_nearest", "nearest_neighbours", "pair_distances"]
+__all__ = ["mutual_nearest", "nearest_neighbours"]
 
 _SERIAL_ELEMENTS = 32_768  # torch's CPU grain size: smaller element-wise ops run on one thread
 
@@ -190,10 +190,3 @@ def mutual_nearest(
     return torch.stack([obj_idx[keep], scene_idx[keep]], dim=1)
 
 
-def pair_distances(obj_feats: torch.Tensor, scene_feats: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
-    """L2 feature distance (K,) of every pair (K, 2) ``(object index, scene index)``."""
-    _check_features(obj_feats, scene_feats)
-    if pairs.ndim != 2 or pairs.shape[1] != 2:
-        raise ValueError(f"pairs must be (K, 2), got {tuple(pairs.shape)}")
-    pairs = pairs.to(obj_feats.device)
-    return (obj_feats[pairs[:, 0]] - scene_feats[pairs[:, 1]].to(obj_feats.dtype)).norm(dim=1)

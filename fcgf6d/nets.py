@@ -266,11 +266,6 @@ def build_unet(cfg: UNetConfig, generator: torch.Generator | None = None) -> Min
     return net
 
 
-def count_parameters(net: nn.Module) -> int:
-    """Number of trainable parameters (shared modules counted once)."""
-    return sum(p.numel() for p in net.parameters() if p.requires_grad)
-
-
 class FeaturePair(nn.Module):
     """The object and scene feature networks of FCGF6D.
 

@@ -82,10 +82,6 @@ class ModelStore:
         """Alias -> version number of a model (``latest`` is implicit and not listed)."""
         return dict(sorted(read_aliases(name, self._model_dir(name))[1].items()))
 
-    def alias_counter(self, name: str) -> int:
-        """How many times the model's aliases changed (0 before the first promote)."""
-        return read_aliases(name, self._model_dir(name))[0]
-
     def watch_token(self, name: str) -> tuple[int, int]:
         """A cheap value that changes when an alias moves or a version is published.
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fcgf6d.matching import mutual_nearest, nearest_neighbours, pair_distances
+from fcgf6d.matching import mutual_nearest, nearest_neighbours
 
 pytestmark = pytest.mark.unit
 
@@ -79,7 +79,6 @@ def test_nearest_neighbours_distances() -> None:
     ref_d, ref_i = torch.cdist(a, b).topk(2, dim=1, largest=False)
     torch.testing.assert_close(idx, ref_i)
     torch.testing.assert_close(dist, ref_d)
-    torch.testing.assert_close(pair_distances(a, b, torch.stack([torch.arange(64), idx[:, 0]], 1)), ref_d[:, 0])
 
 
 def test_empty_and_bad_input() -> None:

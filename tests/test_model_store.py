@@ -132,7 +132,7 @@ def test_concurrent_promotes_lose_no_update(store: ModelStore) -> None:
     for proc in procs:
         proc.join(timeout=60)
         assert proc.exitcode == 0
-    assert store.alias_counter("pose") == 15
+    assert store.watch_token("pose")[0] == 15  # the alias counter: every promote counted
     assert sorted(store.aliases("pose")) == ["w0", "w1", "w2"]
 
 

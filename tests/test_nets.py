@@ -7,9 +7,14 @@ import pytest
 import torch
 
 from fcgf6d.features import compute_features, make_sparse_batch
-from fcgf6d.nets import FeaturePair, UNetConfig, build_unet, count_parameters
+from fcgf6d.nets import FeaturePair, UNetConfig, build_unet
 
 pytestmark = pytest.mark.unit
+
+
+def _parameters(net: torch.nn.Module) -> int:
+    """Trainable parameters; a module shared by two networks counts once (`parameters()` dedups)."""
+    return sum(p.numel() for p in net.parameters() if p.requires_grad)
 
 # A tiny network so that whole-network tests run in a fraction of a second.
 TINY = UNetConfig(
@@ -61,7 +66,7 @@ def run(
     [("MinkUNet34", 37.9), ("MinkUNet50", 31.8), ("MinkUNet14-small", 4.21)],
 )
 def test_parameter_counts(arch: str, expected_millions: float) -> None:
-    count = count_parameters(build_unet(UNetConfig(arch=arch, in_channels=3)))
+    count = _parameters(build_unet(UNetConfig(arch=arch, in_channels=3)))
     assert abs(count / 1e6 - expected_millions) / expected_millions < 0.01
 
 
@@ -138,7 +143,7 @@ def test_feature_pair_sharing() -> None:
     assert shared.object_net is shared.scene_net
     separate = FeaturePair(TINY, shared=False)
     assert separate.object_net is not separate.scene_net
-    assert count_parameters(separate) == 2 * count_parameters(shared)
+    assert _parameters(separate) == 2 * _parameters(shared)
 
 
 def test_compute_features_splits_per_cloud_in_input_order() -> None:

@@ -19,7 +19,6 @@ from fcgf6d.registration import (
     point_spacing_mm,
     refine_icp,
     refit_batch,
-    refit_on_inliers,
     register,
     register_hypotheses,
     roc_auc,
@@ -275,7 +274,8 @@ def test_refit_corrects_a_hypothesis_off_by_degrees(ape_points, pose) -> None:
     dst, pairs, _ = _correspondences(src, R, t, 300, 0.6, 0.3, seed=8)
     s, d = src[pairs[:, 0]], dst[pairs[:, 1]]
     off = Rotation.from_rotvec([0.0, 0.0, np.radians(2.0)]).as_matrix() @ R
-    rot, trans, inlier = refit_on_inliers(s, d, off, t, 4.0, iterations=5)
+    rots, transs, inliers = refit_batch(s, d, off[None], t[None], 4.0, iterations=5)
+    rot, trans, inlier = rots[0], transs[0], inliers[0]
     assert _rotation_deg(rot, R) < 0.1 and np.linalg.norm(trans - t) < 0.2
     assert inlier.sum() >= 175
 

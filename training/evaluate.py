@@ -23,7 +23,7 @@ import torch
 from fcgf6d.bundle import ModelBundle, ObjectEntry, load_bundle_from_store
 from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator
 from fcgf6d.estimator_config import parse_estimator_settings
-from fcgf6d.metrics import add_or_adds, adds, adds_auc, format_table, rre_deg, rte_mm
+from fcgf6d.metrics import adds_auc, format_table, score_pose
 from model_store import ModelStore, default_root
 from training.bop import BopInstance, BopSplit
 from training.validation import correct_match_share
@@ -172,13 +172,12 @@ def score_instance(
         return PoseRecord(scene_id, im_id, inst.obj_id, float(inst.visib_fract), False, float("inf"), float("inf"),
                           False, float("nan"), float("nan"), 0.0, inlier_ratio, time_ms, unseen_share=unseen_share)
     model_points = entry.points_mm.cpu().numpy().astype(np.float64)
-    err_s = adds(model_points, R_gt, t_gt, R, t)
-    err = add_or_adds(model_points, R_gt, t_gt, R, t, entry.symmetric)
     # The identity plus the catalogue's discrete symmetries: RRE up to an equivalent rotation.
     symmetries = np.concatenate([np.eye(4)[None], entry.symmetries_discrete]) if entry.symmetric else None
+    score = score_pose(model_points, entry.diameter_mm, entry.symmetric, R_gt, t_gt, R, t, symmetries)
     return PoseRecord(
-        scene_id, im_id, inst.obj_id, float(inst.visib_fract), True, float(err_s), float(err),
-        bool(err < 0.1 * entry.diameter_mm), float(rre_deg(R_gt, R, symmetries)), float(rte_mm(t_gt, t)),
+        scene_id, im_id, inst.obj_id, float(inst.visib_fract), True, float(score.adds_mm), float(score.add_s_mm),
+        score.success_01d, float(score.rre_deg), float(score.rte_mm),
         float(confidence), inlier_ratio, time_ms, list(evidence or []), unseen_share,
     )
 

@@ -21,7 +21,7 @@ from .evidence import (
 )
 from .icp import IcpResult, refine_icp
 from .kabsch import kabsch
-from .register import refit_batch, refit_on_inliers, register, register_hypotheses
+from .register import refit_batch, register, register_hypotheses
 
 __all__ = [
     "FEATURE_NAMES",
@@ -38,7 +38,6 @@ __all__ = [
     "pose_evidence",
     "refine_icp",
     "refit_batch",
-    "refit_on_inliers",
     "register",
     "register_hypotheses",
     "roc_auc",

@@ -11,7 +11,7 @@ from .ransac_open3d import ransac_open3d
 from .ransac_torch import ransac_torch
 from .residuals import hypothesis_coefficients, residual_features, weighted_moments
 
-__all__ = ["refit_batch", "refit_on_inliers", "register", "register_hypotheses"]
+__all__ = ["refit_batch", "register", "register_hypotheses"]
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -54,30 +54,6 @@ def _gather64(points: ArrayLike, index: np.ndarray) -> np.ndarray:
 
 def _residuals(src: np.ndarray, dst: np.ndarray, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
     return np.linalg.norm(src @ rot.T + trans - dst, axis=1)
-
-
-def refit_on_inliers(
-    src: np.ndarray,
-    dst: np.ndarray,
-    rot: np.ndarray,
-    trans: np.ndarray,
-    inlier_distance_mm: float,
-    iterations: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares refits of one pose on its inliers, in float64 (``refit_batch`` of one).
-
-    Args:
-        src: (K, 3) float64 source points of the correspondences, mm.
-        dst: (K, 3) float64 destination points.
-        rot: (3, 3) starting rotation; trans: (3,) starting translation, mm.
-        inlier_distance_mm: residual below which a correspondence is an inlier.
-        iterations: refit rounds at most (0: only the inliers of the starting pose).
-
-    Returns:
-        R (3, 3), t (3,), inlier mask (K,) bool of the returned pose.
-    """
-    rots, transs, inliers = refit_batch(src, dst, np.asarray(rot)[None], np.asarray(trans)[None], inlier_distance_mm, iterations)
-    return rots[0], transs[0], inliers[0]
 
 
 def refit_batch(
