@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
@@ -217,11 +217,28 @@ def load_bundle(
     )
 
 
-def load_bundle_from_store(store: Any, ref: Any, device: torch.device | str = "cpu") -> ModelBundle:
+class VersionStore(Protocol):
+    """What `load_bundle_from_store` needs of a model store (`model_store.ModelStore` is one).
+
+    A Protocol, not an import: this core package does not depend on the store. What `resolve`
+    returns (a `model_store.ResolvedVersion`) is handed back to the other three as the ref.
+    """
+
+    def resolve(self, ref: Any) -> Any: ...
+
+    def verify(self, ref: Any) -> dict[str, Any]: ...
+
+    def load_tensors(self, ref: Any, filename: str, device: torch.device | str = ..., *,
+                     verify: bool = ...) -> dict[str, torch.Tensor]: ...
+
+    def read_json(self, ref: Any, filename: str, *, verify: bool = ...) -> Any: ...
+
+
+def load_bundle_from_store(store: VersionStore, ref: Any, device: torch.device | str = "cpu") -> ModelBundle:
     """Verify a model-store version, then build its bundle on `device`.
 
-    `store` is a `model_store.ModelStore` (duck-typed, so that this core package does not import
-    the store); `ref` a reference string or an already resolved version. Resolving once means an
+    `store` is a `VersionStore` (a `model_store.ModelStore`, or any object with its four
+    methods); `ref` a reference string or an already resolved version. Resolving once means an
     alias moving meanwhile cannot mix two versions' files; the files are hashed once, by verify.
     """
     resolved = store.resolve(ref)
