@@ -60,6 +60,7 @@ def test_check_records_names_the_bad_record() -> None:
         records_module.check_records("not records")  # type: ignore[arg-type]
 
 
+@pytest.mark.slow
 def test_registration_bench_compares_both_backends(tmp_path: Path) -> None:
     records = _run_bench("registration.py", "--models", str(LMO_MODELS), "--objects", "1", "--trials", "2", "--iterations", "300",
                          "--pairs", "300", "--inlier-ratios", "0.5", "--devices", "cpu", "--repeats", "1",
@@ -72,6 +73,7 @@ def test_registration_bench_compares_both_backends(tmp_path: Path) -> None:
     assert all(r["value"] > 0 for r in _by_metric(records, "time_ms_median"))
 
 
+@pytest.mark.slow
 def test_sparse_conv_bench_reports_time_and_memory(tmp_path: Path) -> None:
     records = _run_bench("sparse_conv.py", "--net", "MinkUNet14-small", "--voxels", "2000", "--repeats", "1",
                          "--passes", "forward", "--devices", "cpu", "--threads", "1", out=tmp_path / "s.json")
@@ -79,6 +81,7 @@ def test_sparse_conv_bench_reports_time_and_memory(tmp_path: Path) -> None:
     assert all(r["value"] > 0 for r in records) and records[0]["params"]["voxels"] == 2000
 
 
+@pytest.mark.slow
 def test_synth_bench_counts_frames(tmp_path: Path) -> None:
     records = _run_bench("synth.py", "--models", str(LMO_MODELS), "--frames", "2", "--frames-per-scene", "2",
                          "--size", "160x120", "--workers", "1", out=tmp_path / "y.json")
@@ -87,6 +90,7 @@ def test_synth_bench_counts_frames(tmp_path: Path) -> None:
     assert all(r["params"]["frames"] == 2 and r["value"] > 0 for r in fps)
 
 
+@pytest.mark.slow
 def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
     records = _run_bench("latency.py", "--models-dir", str(LMO_MODELS), "--objects", "1", "--scene-points", "2000", "--frames", "1", "--repeats", "1",
                          "--size", "320x240", "--devices", "cpu", "--threads", "1", "--prior", "gt",
@@ -96,6 +100,7 @@ def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
     assert p50["total_ms_p50"] >= p50["network_ms_p50"] > 0
 
 
+@pytest.mark.slow
 def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path: Path) -> None:
     """`--estimator` lays settings over the checkpoint's: production re-centres its crops, and
     with `recentre` off no time goes to it; the records say which settings ran."""
@@ -112,6 +117,7 @@ def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path:
     assert proc.returncode == 2 and "--estimator" in proc.stderr and "recentre" in proc.stderr, proc.stderr
 
 
+@pytest.mark.slow
 def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: Path, tmp_path: Path) -> None:
     records = _run_bench("accuracy.py", "--split", str(one_frame_split), "--model", "lmo@production",
                          "--prior", "gt", "--max-frames", "1", "--threads", "1", out=tmp_path / "a.json")
@@ -121,12 +127,14 @@ def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: P
     assert all(r["params"]["model"].startswith("lmo@") for r in records)
 
 
+@pytest.mark.slow
 def test_accuracy_bench_refuses_a_bad_estimator_setting(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, str(REPO / "bench" / "accuracy.py"), "--split", str(tmp_path),
                            "--estimator", '{"hypotheses": 0}'], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--estimator" in proc.stderr and "hypotheses" in proc.stderr, proc.stderr
 
 
+@pytest.mark.slow
 def test_load_bench_against_a_server_it_starts(tmp_path: Path) -> None:
     records = _run_bench("load.py", "--concurrency", "1", "--seconds", "2", "--objects", "1", "--size", "320x240",
                          out=tmp_path / "d.json")

@@ -148,6 +148,7 @@ def test_unknown_route_and_method_are_json(service_server):
     _assert_error(httpx.get(f"{service_server.url}/estimate"), 405, "method_not_allowed")
 
 
+@pytest.mark.slow
 def test_bad_requests_do_not_change_state(service_server, rendered_frames):
     frame = rendered_frames[1]
     url = f"{service_server.url}/estimate"

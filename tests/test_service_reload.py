@@ -47,6 +47,7 @@ class _SteadyClient:
         self._thread.join(timeout=60)
 
 
+@pytest.mark.slow
 def test_hot_reload_under_steady_requests(live_server, tmp_path, publish_tiny_model, rendered_frames):
     root = tmp_path / "store"
     publish_tiny_model(root, seed=0)
@@ -77,6 +78,7 @@ def _corrupt(store: ModelStore, version: int, filename: str) -> None:
     path.write_bytes(bytes(data))
 
 
+@pytest.mark.slow
 def test_corrupt_version_is_refused_and_old_one_keeps_serving(live_server, tmp_path, publish_tiny_model, rendered_frames):
     root = tmp_path / "store"
     publish_tiny_model(root, seed=0)

@@ -58,6 +58,7 @@ def test_invalid_settings_are_refused(clean_env, kwargs):
         Settings(**kwargs)
 
 
+@pytest.mark.slow
 def test_cli_reports_invalid_settings(clean_env):
     run = subprocess.run([sys.executable, "-m", "service", "--queue-size", "0"], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and "queue_size" in run.stderr
@@ -69,6 +70,7 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_process_serves_and_shuts_down_gracefully(model_store_root, rendered_frames):
     """`python -m service` on a store; SIGTERM during a request: the request still gets its answer."""
     port = _free_port()
