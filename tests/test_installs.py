@@ -30,10 +30,12 @@ def _python(code: str, blocked: tuple[str, ...] = ()) -> subprocess.CompletedPro
                           capture_output=True, text=True, timeout=120)
 
 
-def test_the_service_imports_without_open3d() -> None:
-    """Serving uses Open3D only for ICP (`refine`): `import service.app` must not load it."""
-    run = _python("import service.app, fcgf6d.registration, fcgf6d.estimator; "
-                  "assert 'open3d' not in sys.modules, 'open3d was imported'", blocked=("open3d",))
+def test_the_service_imports_without_open3d_or_the_training_packages() -> None:
+    """The `serve` extra has no Open3D (only ICP, `refine`, uses it) and none of the training-only
+    packages: `python -m service`'s imports must not need them."""
+    run = _python("import service.app, service.__main__, fcgf6d.registration, fcgf6d.estimator; "
+                  "assert 'open3d' not in sys.modules, 'open3d was imported'",
+                  blocked=("open3d", "yaml", "tqdm", "tensorboard", "training"))
     assert run.returncode == 0, run.stderr
 
 
