@@ -69,3 +69,15 @@ def test_the_lock_pins_the_installed_versions_of_everything_the_extras_need() ->
     assert run.returncode == 0, run.stdout + run.stderr
     lock = (REPO / "docker" / "requirements.lock").read_text()
     assert "\ntorch==" not in lock and "\nopen3d==" not in lock, "torch and open3d are pinned in constraints.txt only"
+
+
+def test_import_bench_reports_each_module_and_whether_open3d_loaded(tmp_path: Path) -> None:
+    import json
+
+    out = tmp_path / "imports.json"
+    run = subprocess.run([sys.executable, "bench/imports.py", "--repeats", "1", "--modules", "service.app", "open3d",
+                          "--json", str(out)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    records = {(r["params"]["module"], r["metric"]): r["value"] for r in json.loads(out.read_text())}
+    assert records[("service.app", "open3d_loaded")] == 0.0 and records[("open3d", "open3d_loaded")] == 1.0
+    assert records[("service.app", "import_s")] > 0 and "| service.app |" in run.stdout
