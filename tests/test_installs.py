@@ -71,6 +71,7 @@ def test_the_lock_pins_the_installed_versions_of_everything_the_extras_need() ->
     assert "\ntorch==" not in lock and "\nopen3d==" not in lock, "torch and open3d are pinned in constraints.txt only"
 
 
+@pytest.mark.slow
 def test_import_bench_reports_each_module_and_whether_open3d_loaded(tmp_path: Path) -> None:
     import json
 
