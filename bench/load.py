@@ -186,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model = httpx.get(f"{url}/v1/model", timeout=10).json()
         objects = [o["id"] for o in httpx.get(f"{url}/v1/objects", timeout=10).json()["objects"]]
-        parts = _frame_parts(tuple(int(v) for v in args.size.split("x")))
+        width, height = (int(v) for v in args.size.split("x"))
+        parts = _frame_parts((width, height))
         if args.objects:
             parts["objects"] = (None, json.dumps(objects[: args.objects]).encode(), "text/plain")
         rows, records = [], []

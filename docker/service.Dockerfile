@@ -39,12 +39,14 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     && pip install -c /tmp/constraints.txt open3d
 
 # The service needs fcgf6d, model_store and service (with boto3 for s3:// stores); training stays out.
+# Every other package at the version of docker/requirements.lock.
+COPY docker/requirements.lock /tmp/requirements.lock
 COPY pyproject.toml README.md /src/
 COPY fcgf6d /src/fcgf6d
 COPY model_store /src/model_store
 COPY service /src/service
 RUN --mount=type=cache,target=/root/.cache/pip \
-    pip install -c /tmp/constraints.txt '/src[s3]'
+    pip install -c /tmp/constraints.txt -c /tmp/requirements.lock '/src[serve,icp,s3]'
 
 # The image holds only the version it serves: copy that one (and the aliases pointing at it) out of
 # the bundled store, verifying every file; the runtime stage takes the picked store alone.

@@ -19,7 +19,6 @@ from fcgf6d.registration import (
     point_spacing_mm,
     refine_icp,
     refit_batch,
-    refit_on_inliers,
     register,
     register_hypotheses,
     roc_auc,
@@ -34,6 +33,8 @@ from fcgf6d.registration.ransac_torch import (
 from fcgf6d.registration.residuals import hypothesis_coefficients, residual_features, weighted_moments
 from fcgf6d.registration.sampling import compatible_triples
 from paths import LMO_MODELS
+
+pytestmark = pytest.mark.unit
 
 K_LMO = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 BACKENDS = ["torch", "open3d"]
@@ -273,7 +274,8 @@ def test_refit_corrects_a_hypothesis_off_by_degrees(ape_points, pose) -> None:
     dst, pairs, _ = _correspondences(src, R, t, 300, 0.6, 0.3, seed=8)
     s, d = src[pairs[:, 0]], dst[pairs[:, 1]]
     off = Rotation.from_rotvec([0.0, 0.0, np.radians(2.0)]).as_matrix() @ R
-    rot, trans, inlier = refit_on_inliers(s, d, off, t, 4.0, iterations=5)
+    rots, transs, inliers = refit_batch(s, d, off[None], t[None], 4.0, iterations=5)
+    rot, trans, inlier = rots[0], transs[0], inliers[0]
     assert _rotation_deg(rot, R) < 0.1 and np.linalg.norm(trans - t) < 0.2
     assert inlier.sum() >= 175
 

@@ -24,7 +24,7 @@ from .evidence import (
 )
 from .icp import IcpResult, refine_icp
 from .kabsch import kabsch
-from .register import refit_batch, refit_on_inliers, register, register_hypotheses
+from .register import refit_batch, register, register_hypotheses
 
 __all__ = [
     "FEATURE_NAMES",
@@ -44,7 +44,6 @@ __all__ = [
     "pose_evidence",
     "refine_icp",
     "refit_batch",
-    "refit_on_inliers",
     "register",
     "register_hypotheses",
     "roc_auc",
