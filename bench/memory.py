@@ -26,9 +26,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from load import RssSampler, _frame_parts, start_server  # noqa: E402
-from records import record, write_records  # noqa: E402
 
 from fcgf6d.metrics import format_table  # noqa: E402
+from records import record, write_records  # noqa: E402
 
 
 def single_colour_parts(width: int, height: int) -> dict:

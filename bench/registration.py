@@ -62,7 +62,6 @@ from fcgf6d.registration import RegistrationConfig, register  # noqa: E402
 from fcgf6d.registration.icp import facing_camera  # noqa: E402
 from records import record, write_records  # noqa: E402
 
-
 DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "data" / "lmo" / "models"
 
 

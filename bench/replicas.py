@@ -31,6 +31,7 @@ import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from typing import IO
 
 import httpx
 
@@ -212,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(args.replicas):
             port = _free_port()
             replica_env = {**env, "POSE_MODEL_CACHE": str(work / f"cache-{i}")}
-            log = subprocess.DEVNULL
+            log: int | IO[str] = subprocess.DEVNULL
             if args.logs:
                 args.logs.mkdir(parents=True, exist_ok=True)
                 log = open(args.logs / f"replica-{i}.log", "w")  # noqa: SIM115 - closed with the process

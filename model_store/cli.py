@@ -237,7 +237,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         store = ModelStore(getattr(args, "root", None) or default_root())
         record, text = args.func(store, args)
-    except (ModelStoreError, ValueError, TypeError, OSError, ImportError, *client_errors()) as exc:
+    except (ModelStoreError, ValueError, TypeError, OSError, ImportError, *client_errors()) as exc:  # type: ignore[misc]  # a tuple built at run time
         if as_json and args.command == "verify" and isinstance(exc, Corrupt):
             print(json.dumps({"ref": exc.ref, "ok": False, "problems": exc.problems}, indent=2))
         message = " ".join(str(exc).split())  # one line, whatever the exception text holds

@@ -54,7 +54,7 @@ class ModelStore:
     def __init__(self, root: str | os.PathLike[str] | None = None, *, lock_timeout_s: float = 30.0) -> None:
         if lock_timeout_s <= 0:
             raise ValueError(f"lock_timeout_s must be > 0, got {lock_timeout_s}")
-        self.root = Path(root) if root is not None else default_root()
+        self.root: Path = Path(root if root is not None else default_root())
         self.lock_timeout_s = lock_timeout_s
 
     def __repr__(self) -> str:

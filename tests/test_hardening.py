@@ -237,7 +237,7 @@ def _closed_by_server(sock: socket.socket, within_s: float) -> bool:
         try:
             if sock.recv(65536) == b"":
                 return True
-        except socket.timeout:
+        except TimeoutError:
             return False
         except OSError:  # reset
             return True

@@ -42,7 +42,7 @@ def test_proposals_of_one_object_are_distinct_ranked_and_inside_the_image(render
     specs = _object_specs(lmo_catalogue)
     proposals = object_proposals(cloud.points_mm, cloud.colors, frame.K, frame.depth.shape, specs, 4, ProposalConfig())
     h, w = frame.depth.shape
-    for obj_id, diameter, _ in specs:
+    for obj_id, _diameter, _ in specs:
         found = proposals[obj_id]
         assert 1 <= len(found) <= 4
         assert [p.score for p in found] == sorted((p.score for p in found), reverse=True)

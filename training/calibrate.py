@@ -146,6 +146,11 @@ def score_samples(model: ConfidenceModel, samples: list[Sample], threshold: floa
     return out
 
 
+def _xywh(box: list[float]) -> tuple[float, float, float, float]:
+    x, y, w, h = (float(v) for v in box)
+    return x, y, w, h
+
+
 def _read_real_frames(split: str | Path) -> list[tuple[Frame, list[tuple[float, float, float, float]]]]:
     """Frames of a BOP split without masks (rgb/, depth/, scene_camera.json, scene_gt_info.json),
     each with the visible boxes of its instances at least 30 % visible."""
@@ -154,10 +159,13 @@ def _read_real_frames(split: str | Path) -> list[tuple[Frame, list[tuple[float, 
         cameras = json.loads((scene_dir / "scene_camera.json").read_text())
         infos = json.loads((scene_dir / "scene_gt_info.json").read_text())
         for im_id, cam in sorted(cameras.items(), key=lambda kv: int(kv[0])):
-            rgb = cv2.cvtColor(cv2.imread(str(scene_dir / "rgb" / f"{int(im_id):06d}.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            bgr = cv2.imread(str(scene_dir / "rgb" / f"{int(im_id):06d}.png"), cv2.IMREAD_COLOR)
             depth = cv2.imread(str(scene_dir / "depth" / f"{int(im_id):06d}.png"), cv2.IMREAD_UNCHANGED)
+            if bgr is None or depth is None:
+                raise FileNotFoundError(f"{scene_dir}: image {im_id} has no readable rgb/ or depth/ PNG")
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             K = np.asarray(cam["cam_K"], np.float64).reshape(3, 3)
-            boxes = [tuple(float(v) for v in i["bbox_visib"]) for i in infos.get(im_id, []) if i.get("visib_fract", 0) >= 0.3]
+            boxes = [_xywh(i["bbox_visib"]) for i in infos.get(im_id, []) if i.get("visib_fract", 0) >= 0.3]
             frames.append((Frame(rgb=rgb, depth=depth, K=K, depth_scale=float(cam.get("depth_scale", 1.0))), boxes))
     return frames
 

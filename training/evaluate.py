@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry, load_bundle_from_store
-from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator
+from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator, PoseResult
 from fcgf6d.estimator_config import parse_estimator_settings
 from fcgf6d.metrics import adds_auc, format_table, score_pose
 from model_store import ModelStore, default_root
@@ -131,9 +131,9 @@ def evaluate_bundle(
                 found, _, _ = estimator.solve(scene, feats, objects=[obj_id], max_instances=len(mine), refine=refine)
                 per_instance_ms = (time.perf_counter() - start) * 1e3 / len(mine)
                 free = list(mine)
-                for pose in found:
-                    k = min(free, key=lambda j: float(np.linalg.norm(np.asarray(instances[j].t, np.float64).reshape(3) - pose.t)))
-                    box_free[k] = {"pose": pose, "ms": per_instance_ms}
+                for estimate in found:
+                    k = min(free, key=lambda j: float(np.linalg.norm(np.asarray(instances[j].t, np.float64).reshape(3) - estimate.t)))
+                    box_free[k] = {"pose": estimate, "ms": per_instance_ms}
                     free.remove(k)
                 for k in free:
                     box_free[k] = {"pose": None, "ms": per_instance_ms}
@@ -161,7 +161,7 @@ def evaluate_bundle(
                     entry.features, cloud_feats[torch.as_tensor(idx, device=cloud_feats.device)],
                     model_points @ R_gt.T + t_gt, points_mm[idx], fmr_tau1_voxels * voxel, unseen_voxels * voxel,
                 )
-            pose = poses[0] if poses else None
+            pose: PoseResult | None = poses[0] if poses else None
             rec = score_instance(
                 sample.scene_id, sample.im_id, inst, entry, pose.R if pose else None, pose.t if pose else None,
                 pose.confidence if pose else 0.0, ratio, shared_ms / len(instances) + solve_ms,

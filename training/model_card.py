@@ -269,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.check:
         for ref in archive_new_versions(ModelStore(root), args.history):
             print(f"archived {ref} in {args.history}")
-    card = build_card(root, args.history)
+    card = build_card(Path(root), args.history)
     if args.check:
         current = args.out.read_text() if args.out.is_file() else ""
         if current != card:
