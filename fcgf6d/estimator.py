@@ -89,13 +89,15 @@ class PoseEstimator:
         When the checkpoint was trained on object crops (`preprocess.crop_factor`), each detection
         also gets a crop as in training: the points within crop_factor x diameter of the median of
         the points inside its box, voxelised from the full-resolution cloud (or taken from the V_S
-        sample when `preprocess.crop_resolution` is "sampled").
+        sample when `preprocess.crop_resolution` is "sampled"). With `EstimatorConfig.proposals`
+        (and full-resolution crops) every object asked for without a box gets proposals instead
+        (`fcgf6d.proposals`): its first-ranked one is cut as a crop, and the whole-scene sample
+        is left out.
 
         Args:
-            objects: the objects `solve` will be asked for (None: all, or not known). When each
-                of them has a full-resolution crop, the whole-scene sample is left out
-                (`has_whole` False): only the crops go through the network, and `solve` refuses
-                other objects.
+            objects: the objects `solve` will be asked for (None: all). When each of them has a
+                full-resolution crop, the whole-scene sample is left out (`has_whole` False):
+                only the crops go through the network, and `solve` refuses other objects.
         """
         start = time.perf_counter()
         pre = self.bundle.preprocess
@@ -113,15 +115,17 @@ class PoseEstimator:
         wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
         proposals = None
         uses_crops = pre.crop_factor is not None and pre.crop_resolution == "full"
-        if not detections and uses_crops and self.cfg.proposals:
+        # Objects without a box are searched around their proposals (fcgf6d.detection_free).
+        boxed = {int(d.object_id) for d in detections}
+        unboxed = [i for i in (sorted(wanted) if wanted is not None else sorted(self.bundle.objects)) if i not in boxed]
+        if unboxed and uses_crops and self.cfg.proposals:
             proposal_start = time.perf_counter()
-            searched = sorted(wanted) if wanted is not None else sorted(self.bundle.objects)
             proposals = object_proposals(
                 points, colors, frame.K, depth_mm.shape,
-                [(i, self.bundle.objects[i].diameter_mm, self.chroma[i]) for i in searched],
+                [(i, self.bundle.objects[i].diameter_mm, self.chroma[i]) for i in unboxed],
                 self.cfg.proposals_per_object, self.cfg.proposal,
             )
-            detections = proposal_detections(proposals, 0)
+            detections = [*detections, *proposal_detections(proposals, 0)]
             proposals_ms = (time.perf_counter() - proposal_start) * 1e3
         if uses_crops:
             # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
@@ -229,8 +233,16 @@ class PoseEstimator:
         boxes: dict[int, list[tuple[float, float, float, float]]] = {}
         for det in detections:
             boxes.setdefault(int(det.object_id), []).append(det.bbox)
+        searched_free: tuple[list[PoseResult], list[int], dict[str, float]] | None = None
         if scene.proposals is not None:
-            return self._solve_proposals(scene, scene_feats, entries, max_instances, min_confidence, refine, should_stop)
+            # Unboxed objects go through their proposals, boxed ones through their boxes below.
+            free = [e for e in entries if e.id not in boxes]
+            if free:
+                searched_free = self._solve_proposals(scene, scene_feats, free, max_instances, min_confidence, refine, should_stop)
+            entries = [e for e in entries if e.id in boxes]
+            if not entries:
+                assert searched_free is not None
+                return searched_free
         if not scene.has_whole:
             uncropped = [e.id for e in entries if not crops_of(scene, e.id, boxes.get(e.id))]
             if uncropped:
@@ -264,13 +276,18 @@ class PoseEstimator:
         if not self.cfg.fallback:
             timings.pop("fallback")
         timings.pop("proposal_crops")
+        if searched_free is not None:
+            free_poses, free_missing, free_timings = searched_free
+            poses = sorted([*poses, *free_poses], key=lambda p: (p.object_id, p.instance))
+            not_found = sorted([*not_found, *free_missing])
+            timings = {**free_timings, **{k: v + free_timings.get(k, 0.0) for k, v in timings.items()}}
         return poses, not_found, timings
 
     def _solve_proposals(
         self, scene: PreparedScene, scene_feats: SceneFeatures, entries: list[ObjectEntry], max_instances: int, min_confidence: float,
         refine: bool, should_stop: Callable[[], bool] | None = None,
     ) -> tuple[list[PoseResult], list[int], dict[str, float]]:
-        """`solve` for a scene prepared without detections: each object's proposal crops
+        """`solve` for the objects of `entries`, which have no box: each object's proposal crops
         (`fcgf6d.detection_free`)."""
         assert scene.proposals is not None
         unknown = [e.id for e in entries if e.id not in scene.proposals]

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry, PreprocessConfig
-from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator, points_in_boxes
+from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator, SceneFeatures, points_in_boxes
 from fcgf6d.metrics import add_or_adds
 from fcgf6d.nets import UNetConfig, build_unet
 from fcgf6d.objects import LMO_NAMES, load_catalogue, sample_surface
@@ -218,7 +218,7 @@ def test_detection_crops_are_voxelised_from_the_full_resolution_cloud(scene) -> 
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     full = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000))
     sampled = PoseEstimator(_crop_bundle(bundle, "sampled"), EstimatorConfig(ransac_iterations=3000))
-    scene_full, scene_sampled = full.prepare(rgbd, [det]), sampled.prepare(rgbd, [det])
+    scene_full, scene_sampled = full.prepare(rgbd, [det], objects=[twice]), sampled.prepare(rgbd, [det], objects=[twice])
     (crop,), (crop_s,) = scene_full.crops, scene_sampled.crops
     q = bundle.preprocess.voxel_mm
 
@@ -254,7 +254,8 @@ def test_a_frame_whose_objects_all_have_crops_sends_only_the_crops_through_the_n
     det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
     other = next(i for i in sorted(bundle.objects) if i != twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
-    estimator = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000))
+    # Without proposals (the whole-scene sample is the search region of unboxed objects).
+    estimator = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000, proposals=False))
 
     both = estimator.prepare(rgbd, [det])
     crops_only = estimator.prepare(rgbd, [det], objects=[bundle.objects[twice].name])
@@ -276,6 +277,28 @@ def test_a_frame_whose_objects_all_have_crops_sends_only_the_crops_through_the_n
     assert len(poses) == 1 and _errors(poses, frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
     with pytest.raises(ValueError, match=rf"objects \[{other}\] have no crop"):
         estimator.solve(crops_only, feats_alone, objects=[twice, other], detections=[det])
+
+
+def test_objects_without_a_box_are_searched_around_their_proposals(scene) -> None:
+    """With proposals (the default) an unboxed object gets proposal crops instead of the
+    whole-scene sample; the boxed object keeps its box crop, and the solve answers both."""
+    frame, catalogue, twice = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
+    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
+    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    other = next(i.obj_id for i in sorted(frame.instances, key=lambda i: -i.visib_fract) if i.obj_id != twice)
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    estimator = _OracleCrops(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000), oracle)
+    mixed = estimator.prepare(rgbd, [det], objects=[twice, other])
+    assert not mixed.has_whole and mixed.proposals is not None and set(mixed.proposals) == {other}
+    assert [c.object_id for c in mixed.crops] == [twice, other]  # the box crop first, then the best proposal
+    assert mixed.crops[0].bbox == det.bbox
+    feats = SceneFeatures(whole=torch.zeros((0, FEATURE_DIM)), crops=[oracle(c) for c in mixed.crops])
+    poses, not_found, timings = estimator.solve(mixed, feats, objects=[twice, other], detections=[det])
+    assert "proposals" in timings and "proposal_crops" in timings
+    found = {p.object_id: p for p in poses}
+    assert twice in found and _errors([found[twice]], frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
+    assert other in found or other in not_found
 
 
 class _OracleCrops(PoseEstimator):

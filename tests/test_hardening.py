@@ -19,6 +19,8 @@ import pytest
 
 from conftest import TEST_ESTIMATOR_SEED, TEST_SETTINGS, LiveServer, torch_thread_count, torch_threads
 
+pytestmark = pytest.mark.server
+
 TOKEN = "hardening-test-token"
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
 LMO_IDS = (1, 5, 6, 8, 9, 10, 11, 12)

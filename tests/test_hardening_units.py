@@ -16,6 +16,8 @@ from service.loader import resolve_served
 from service.multipart import FormPart
 from service.settings import Settings, admin_token
 
+pytestmark = pytest.mark.unit
+
 
 def _part(name: str, text: str) -> FormPart:
     return FormPart(name=name, data=text.encode())

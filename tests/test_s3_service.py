@@ -18,6 +18,8 @@ from model_store.backend import parse_s3_uri
 from s3_util import BUCKET, S3Server, s3_environment
 from service.model_cache import cache_store, localize
 
+pytestmark = pytest.mark.server
+
 
 @pytest.fixture(scope="module")
 def s3_server() -> Iterator[S3Server]:

@@ -24,6 +24,8 @@ from model_store.copy import copy_store
 from model_store.objstore import CLAIM_NAME, ObjectStore
 from s3_util import BUCKET, S3Server, s3_environment
 
+pytestmark = pytest.mark.server
+
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -17,6 +17,8 @@ import yaml
 from deploy_util import active_profiles, api_metric_names, enabled_services, read_dotenv, unmet_dependencies
 from test_deploy import compose_config, compose_env, container_ports, require_tool, run_compose, volume_mounts
 
+pytestmark = pytest.mark.deploy
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 K8S = ROOT / "deploy" / "k8s"

@@ -146,10 +146,11 @@ def _version_row(manifest: dict[str, Any], earlier: dict[int, dict[str, Any]], a
     jitter = config.get("augment", {}).get("crop_jitter")
     if jitter:
         data += f", crop jitter {jitter}"
-    calib = f"{calibration.get('samples', '?')} poses ({calibration.get('positives', '?')} right"
-    if calibration.get("absent_object_negatives"):
-        calib += f", {calibration['absent_object_negatives']} absent"
-    calib += f"), AUC {_fmt(calibration.get('roc_auc'), 3)}"
+    calib = _calibration(calibration)
+    by_prior = manifest.get("metrics", {}).get("by_prior", {})
+    add = _fmt(summary.get("ADD(S)-0.1d"), 3)
+    if len(by_prior) > 1:  # each prior's held-out score, e.g. "0.92 (gt) / 0.85 (none)"
+        add = " / ".join(f"{_fmt(m['summary'].get('ADD(S)-0.1d'), 3)} ({p})" for p, m in by_prior.items())
     cells = [
         label,
         str(manifest.get("created_at", ""))[:10],
@@ -157,7 +158,7 @@ def _version_row(manifest: dict[str, Any], earlier: dict[int, dict[str, Any]], a
         data,
         f"{training.get('steps', '')}",
         _settings(manifest.get("estimator", {}), manifest.get("preprocess", {})),
-        _fmt(summary.get("ADD(S)-0.1d"), 3),
+        add,
         _fmt(summary.get("ADD-S AUC"), 1),
         _fmt(summary.get("ms/object"), 0),
         calib,
@@ -165,8 +166,27 @@ def _version_row(manifest: dict[str, Any], earlier: dict[int, dict[str, Any]], a
     return "| " + " | ".join(cells) + " |"
 
 
-def _per_object(manifest: dict[str, Any]) -> list[str]:
-    rows = manifest.get("metrics", {}).get("per_object", [])
+def _calibration(calibration: dict[str, Any]) -> str:
+    """One cell: what the confidence was fitted on and how it scored (both report formats)."""
+    if "fit" in calibration:  # training.calibrate's report
+        fit, held = calibration["fit"], calibration.get("held_out", {})
+        text = f"{fit.get('samples', '?')} poses ({fit.get('right', '?')} right) on {len(calibration.get('splits', []))} splits"
+        if held:
+            text += f"; held-out AUC {_fmt(held.get('roc_auc'), 3)}, recall {_fmt(held.get('recall'), 3)}"
+        real = calibration.get("real_negatives")
+        if real:
+            text += (f"; real negatives >= threshold: {real['decoy_boxes']['confident']}/{real['decoy_boxes']['answers']} decoy boxes, "
+                     f"{real['no_boxes']['confident']}/{real['no_boxes']['answers']} without boxes")
+        return text
+    text = f"{calibration.get('samples', '?')} poses ({calibration.get('positives', '?')} right"
+    if calibration.get("absent_object_negatives"):
+        text += f", {calibration['absent_object_negatives']} absent"
+    return text + f"), AUC {_fmt(calibration.get('roc_auc'), 3)}"
+
+
+def _per_object(manifest: dict[str, Any], prior: str | None = None) -> list[str]:
+    metrics = manifest.get("metrics", {})
+    rows = metrics.get("by_prior", {}).get(prior, {}).get("per_object", []) if prior else metrics.get("per_object", [])
     lines = [
         "| object | instances | ADD(S)-0.1d | ADD-S AUC | median rotation error (deg) | median translation error (mm) |",
         "|---|---|---|---|---|---|",
@@ -206,10 +226,13 @@ def render_card(manifests: dict[str, dict[int, dict[str, Any]]], aliases: dict[s
                 f"Production: **{name}@{production}** ({network.get('arch', '?')}, {network.get('out_channels', '?')}-d "
                 f"features, {preprocess.get('voxel_mm', '?')} mm voxels, RGB {'on' if preprocess.get('use_rgb') else 'off'}; "
                 f"confidence threshold {manifest.get('confidence', {}).get('threshold', '?')}, calibrated on "
-                f"`{calibration.get('split', '?')}`). Held-out metrics per object:",
+                f"`{calibration.get('split') or ', '.join(calibration.get('splits', [])) or '?'}`). Held-out metrics per object"
+                + (":" if "by_prior" not in manifest.get("metrics", {}) else ", with the true visible boxes (`gt`) and without boxes (`none`):"),
                 "",
-                *_per_object(manifest),
-                "",
+                *(
+                    [line for prior in manifest["metrics"]["by_prior"] for line in [f"Prior `{prior}`:", "", *_per_object(manifest, prior), ""]]
+                    if "by_prior" in manifest.get("metrics", {}) else [*_per_object(manifest), ""]
+                ),
                 f"Reproduce: `{manifest.get('training', {}).get('command', '')}` then `{manifest.get('command', '')}` "
                 "(`docs/training.md` explains the recipe).",
                 "",
