@@ -29,7 +29,7 @@ from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any
 
 from .backend import KeyInfo, LocalBackend, StorageBackend, is_s3_uri
-from .errors import Corrupt, InvalidFileName, ModelStoreError, NotFound
+from .errors import Corrupt, ModelStoreError, NotFound
 from .fsio import sha256_file
 from .layout import ALIASES_NAME, TMP_PREFIX, VERSIONS_DIR, GcReport, Ref, ResolvedVersion, default_root
 from .manifest import build_manifest, check_content, check_import, parse_manifest
@@ -38,7 +38,7 @@ from .staging import STALE_TMP_S, FileSource, collect_files
 from .store import ModelStore
 
 if TYPE_CHECKING:
-    import torch
+    pass
 
 __all__ = ["CLAIM_NAME", "ObjectStore"]
 
@@ -224,28 +224,8 @@ class ObjectStore(ModelStore):
             raise Corrupt(resolved.ref, {filename: problem})
         return data
 
-    def load_tensors(
-        self, ref: Ref, filename: str, device: str | torch.device = "cpu", *, verify: bool = True
-    ) -> dict[str, torch.Tensor]:
-        import safetensors.torch
-        import torch
-
-        check_file_name(filename)
-        if not filename.endswith(".safetensors"):
-            raise InvalidFileName(f"load_tensors reads .safetensors files only, got {filename!r}")
-        try:
-            target = torch.device(device)
-        except (RuntimeError, TypeError) as exc:
-            raise ValueError(f"invalid device {device!r}: {exc}") from None
-        if target.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"device {device!r} requested but CUDA is not available")
-        resolved = self.resolve(ref)
-        data = self.read_bytes(resolved, filename, verify=verify)
-        try:
-            tensors = safetensors.torch.load(data)
-        except Exception as exc:  # safetensors raises its own SafetensorError, and others
-            raise Corrupt(resolved.ref, {filename: f"not a valid safetensors file ({exc})"}) from None
-        return {key: value.to(target) for key, value in tensors.items()}
+    def _tensor_source(self, resolved: ResolvedVersion, filename: str, verify: bool) -> bytes | Path:
+        return self.read_bytes(resolved, filename, verify=verify)  # objects are always read whole
 
     # ----------------------------------------------------------------- writing
 

@@ -234,15 +234,21 @@ class ModelStore:
         if target.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} requested but CUDA is not available")
         resolved = self.resolve(ref)
-        path = resolved.path / filename
-        data = self.read_bytes(resolved, filename) if verify else None
-        if data is None and not path.is_file():
-            raise NotFound(f"{resolved.ref} has no file {filename!r}")
+        source = self._tensor_source(resolved, filename, verify)
         try:
-            tensors = safetensors.torch.load(data) if data is not None else safetensors.torch.load_file(path)
+            tensors = safetensors.torch.load(source) if isinstance(source, bytes) else safetensors.torch.load_file(source)
         except Exception as exc:  # safetensors raises its own SafetensorError, and others
             raise Corrupt(resolved.ref, {filename: f"not a valid safetensors file ({exc})"}) from None
         return {key: value.to(target) for key, value in tensors.items()}
+
+    def _tensor_source(self, resolved: ResolvedVersion, filename: str, verify: bool) -> bytes | Path:
+        """What `load_tensors` parses: the verified bytes, or the file itself when not verifying."""
+        if verify:
+            return self.read_bytes(resolved, filename)
+        path = resolved.path / filename
+        if not path.is_file():
+            raise NotFound(f"{resolved.ref} has no file {filename!r}")
+        return path
 
     # ----------------------------------------------------------------- writing
 

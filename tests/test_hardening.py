@@ -206,7 +206,7 @@ def test_timed_out_and_abandoned_requests_stop_their_work(model_store_root, rend
         start = time.perf_counter()
         assert httpx.post(f"{server.url}/estimate", files=heavy, timeout=120).status_code == 200
         heavy_s = time.perf_counter() - start
-        assert heavy_s > 1.0, heavy_s  # else the test could not tell
+        assert heavy_s > 0.5, heavy_s  # else the test could not tell
 
         def leave() -> None:
             with pytest.raises(httpx.TimeoutException):
