@@ -24,6 +24,7 @@ visible box, and with no boxes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
@@ -99,6 +100,34 @@ def _frame_boxes(sample: Any, bundle: ModelBundle, rng: np.random.Generator, min
     return requests
 
 
+def _boxed_poses(estimator: PoseEstimator, scene: Any, feats: Any, det: Detection) -> list[Any]:
+    """The poses of one boxed request; none when its box gave no crop (fewer than 3 measured
+    points in it), as the service answers such a box."""
+    from fcgf6d.crops import crops_of
+
+    if not scene.has_whole and not crops_of(scene, det.object_id, [det.bbox]):
+        return []
+    poses, _, _ = estimator.solve(scene, feats, objects=[det.object_id], detections=[det])
+    return poses
+
+
+def cached_samples(
+    estimator: PoseEstimator, split: str | Path, seed: int, max_frames: int | None, cache: Path | None
+) -> list[Sample]:
+    """`collect_samples`, kept in `cache` (one JSON file per model, split, seed and frame count)
+    so that a second run, or a refit, does not collect again."""
+    if cache is None:
+        return collect_samples(estimator, split, seed, max_frames)
+    bundle = estimator.bundle
+    path = cache / f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}.json"
+    if path.is_file():
+        return [Sample(tuple(s["features"]), bool(s["right"]), s["kind"]) for s in json.loads(path.read_text())]
+    samples = collect_samples(estimator, split, seed, max_frames)
+    cache.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps([asdict(s) for s in samples]))
+    return samples
+
+
 def collect_samples(
     estimator: PoseEstimator, split: str | Path, seed: int, max_frames: int | None = None, min_visib: float = 0.1,
     kinds: Iterable[str] = SAMPLE_KINDS,
@@ -120,7 +149,7 @@ def collect_samples(
             scene = estimator.prepare(frame, dets, objects=sorted({d.object_id for d in dets}))
             feats = estimator.scene_features([scene])[0]
             for kind, det in requests:
-                poses, _, _ = estimator.solve(scene, feats, objects=[det.object_id], detections=[det])
+                poses = _boxed_poses(estimator, scene, feats, det)
                 samples += [Sample(p.evidence, _is_right(bundle, p.object_id, p.R, p.t, sample.instances), kind) for p in poses]
         if "no_box" in kinds:
             result = estimator.estimate(frame)
@@ -182,8 +211,7 @@ def real_negative_report(estimator: PoseEstimator, split: str | Path, threshold:
             scene = estimator.prepare(frame, dets, objects=ids)
             feats = estimator.scene_features([scene])[0]
             for det in dets:
-                poses, _, _ = estimator.solve(scene, feats, objects=[det.object_id], detections=[det])
-                decoys.append(max((p.confidence for p in poses), default=0.0))
+                decoys.append(max((p.confidence for p in _boxed_poses(estimator, scene, feats, det)), default=0.0))
         result = estimator.estimate(frame)
         found = {p.object_id: p.confidence for p in result.poses}
         no_boxes += [found.get(obj, 0.0) for obj in ids]
@@ -197,13 +225,13 @@ def real_negative_report(estimator: PoseEstimator, split: str | Path, threshold:
 def calibrate(
     bundle: ModelBundle, splits: list[str | Path], seed: int, eval_split: str | Path | None = None,
     real_negatives: str | Path | None = None, max_frames: int | None = None, feature_names: tuple[str, ...] = FEATURE_NAMES,
-    eval_max_frames: int | None = None, samples_out: dict[str, list[Sample]] | None = None,
+    eval_max_frames: int | None = None, samples_out: dict[str, list[Sample]] | None = None, cache: Path | None = None,
 ) -> dict[str, Any]:
     """Fit the confidence on `splits` (never the test split) and report it: the manifest's
     `confidence` section ({"model", "threshold", "calibration"}). `samples_out`, when given,
     receives the labelled samples ("fit", "held_out")."""
     estimator = PoseEstimator(bundle)
-    fit_samples = [s for i, split in enumerate(splits) for s in collect_samples(estimator, split, seed + i, max_frames)]
+    fit_samples = [s for i, split in enumerate(splits) for s in cached_samples(estimator, split, seed + i, max_frames, cache)]
     labels = np.array([s.right for s in fit_samples], bool)
     if not 0 < labels.sum() < len(labels):
         raise ValueError(f"the calibration splits gave {int(labels.sum())} right of {len(labels)} poses: both outcomes are needed")
@@ -212,10 +240,10 @@ def calibrate(
     if samples_out is not None:
         samples_out["fit"] = fit_samples
     section: dict[str, Any] = {"model": model.model_dump(mode="json"), "threshold": THRESHOLD, "calibration": report}
-    bundle.manifest["confidence"] = section
-    scored = PoseEstimator(bundle)  # the new confidence in the searches that follow
+    # The new confidence in the searches that follow (the caller's bundle keeps its own).
+    scored = PoseEstimator(dataclasses.replace(bundle, manifest={**bundle.manifest, "confidence": section}))
     if eval_split is not None:
-        held_out = collect_samples(scored, eval_split, seed + 1000, eval_max_frames)
+        held_out = cached_samples(scored, eval_split, seed + 1000, eval_max_frames, None)
         report["held_out"] = {"split": str(eval_split), **score_samples(model, held_out)}
         if samples_out is not None:
             samples_out["held_out"] = held_out
@@ -237,14 +265,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--json", default=None, help="write the confidence section here")
     parser.add_argument("--samples", default=None, help="write the labelled samples here (JSON)")
+    parser.add_argument("--cache", type=Path, default=None, help="keep each calibration split's samples here (reused when present)")
+    parser.add_argument("--collect-only", action="store_true", help="fill --cache with the splits' samples, fit nothing")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model)
+    if args.collect_only:
+        if args.cache is None:
+            parser.error("--collect-only needs --cache")
+        estimator = PoseEstimator(bundle)
+        for i, split in enumerate(args.split):
+            print(f"{split}: {len(cached_samples(estimator, split, args.seed + i, args.max_frames, args.cache))} samples")
+        return 0
     samples: dict[str, list[Sample]] = {}
     section = calibrate(
         bundle, args.split, args.seed, args.eval_split, args.real_negatives, args.max_frames, eval_max_frames=args.eval_max_frames,
-        samples_out=samples,
+        samples_out=samples, cache=args.cache,
     )
     if args.samples:
         Path(args.samples).write_text(json.dumps({k: [asdict(s) for s in v] for k, v in samples.items()}))

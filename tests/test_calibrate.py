@@ -1,0 +1,68 @@
+"""Confidence calibration (training.calibrate) with the bundled production model on a fresh render."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fcgf6d.estimator import PoseEstimator
+from fcgf6d.registration import FEATURE_NAMES, ConfidenceModel
+from model_store import ModelStore, default_root
+from training.calibrate import SAMPLE_KINDS, calibrate, collect_samples, score_samples
+from training.evaluate import load_bundle_from_store
+
+pytestmark = [pytest.mark.model, pytest.mark.slow]
+
+BOXED = ("true_box", "confused_box", "clutter_box")
+
+
+@pytest.fixture(scope="module")
+def production():
+    return PoseEstimator(load_bundle_from_store(ModelStore(default_root()), "lmo@production", "cpu"))
+
+
+@pytest.fixture(scope="module")
+def boxed_samples(production, one_frame_split):
+    return collect_samples(production, one_frame_split, seed=3, kinds=BOXED)
+
+
+def test_samples_are_reproducible_from_their_seed(production, one_frame_split, boxed_samples) -> None:
+    again = collect_samples(production, one_frame_split, seed=3, kinds=BOXED)
+    assert [(s.kind, s.right) for s in again] == [(s.kind, s.right) for s in boxed_samples]
+    np.testing.assert_allclose([s.features for s in again], [s.features for s in boxed_samples])
+    assert {s.kind for s in boxed_samples} <= set(BOXED) and all(len(s.features) == len(FEATURE_NAMES) for s in boxed_samples)
+
+
+def test_decoy_boxes_score_below_the_threshold_and_true_boxes_above(production, boxed_samples) -> None:
+    threshold = production.instance_threshold
+    scores = production.confidence_model.predict(np.array([s.features for s in boxed_samples]))
+    decoys = [p for s, p in zip(boxed_samples, scores) if s.kind in ("confused_box", "clutter_box") and not s.right]
+    right = [p for s, p in zip(boxed_samples, scores) if s.kind == "true_box" and s.right]
+    assert decoys and right
+    assert np.mean(np.array(decoys) < threshold) >= 0.9, decoys
+    assert np.mean(np.array(right) >= threshold) >= 0.8, right
+
+
+def test_the_fit_is_reproducible_and_reports_each_kind(production, one_frame_split, tmp_path) -> None:
+    """Two fits on the same split and seed give the same model; the report counts every kind."""
+    bundle = production.bundle
+    cache = tmp_path / "cache"
+    first = calibrate(bundle, [one_frame_split], seed=5, cache=cache)
+    assert list(cache.iterdir())  # the samples were kept
+    second = calibrate(bundle, [one_frame_split], seed=5, cache=cache)
+    assert ConfidenceModel.model_validate(first["model"]) == ConfidenceModel.model_validate(second["model"])
+    report = first["calibration"]["fit"]
+    assert set(report["per_kind"]) <= set(SAMPLE_KINDS) and "true_box" in report["per_kind"]
+    assert report["samples"] == sum(k["samples"] for k in report["per_kind"].values())
+    assert 0.5 <= report["roc_auc"] <= 1.0
+
+
+def test_score_samples_counts_confident_wrong_answers() -> None:
+    from training.calibrate import Sample
+
+    model = ConfidenceModel(feature_names=("surface_agreement",), weights=(10.0,), bias=-5.0)
+    row = lambda agree: tuple(agree if n == "surface_agreement" else 0.0 for n in FEATURE_NAMES)  # noqa: E731
+    samples = [Sample(row(0.9), True, "true_box"), Sample(row(0.9), False, "confused_box"), Sample(row(0.1), False, "no_box")]
+    report = score_samples(model, samples)
+    assert report["recall"] == 1.0 and report["false_positive_rate"] == 0.5 and report["roc_auc"] == 0.75
+    assert report["per_kind"]["confused_box"]["confident_wrong"] == 1 and report["per_kind"]["no_box"]["confident_wrong"] == 0
