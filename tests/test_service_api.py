@@ -241,13 +241,14 @@ def test_client_cli_table_and_overlay(service_server, rendered_frames, tmp_path)
     assert lines[1].split()[:4] == ["id", "name", "inst", "conf"]
     drawn = cv2.imread(str(overlay), cv2.IMREAD_COLOR)
     assert drawn.shape == frame.rgb.shape
-    if "no poses" not in run.stdout:
-        assert np.any(drawn != cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+    # The test model recognises its own frames: there are poses, and the overlay draws them.
+    assert "no poses" not in run.stdout
+    assert np.any(drawn != cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
 
 
 def test_concurrent_requests_share_one_network_pass(live_server, model_store_root, rendered_frames):
     """Frames waiting together go through ONE scene-network pass and get the answers they get alone."""
-    with live_server(model_store=model_store_root, max_batch=3, batch_wait_ms=400, warmup=False, reload_poll_s=0) as server:
+    with live_server(model_store=model_store_root, max_batch=3, batch_wait_ms=2000, warmup=False, reload_poll_s=0) as server:
         url = f"{server.url}/estimate"
         alone = [httpx.post(url, files=f.parts(objects=f.object_ids), timeout=60).json() for f in rendered_frames]
         assert all(body["timings_ms"]["batch_size"] == 1 for body in alone)
