@@ -39,30 +39,35 @@ def chromaticity(colors: np.ndarray) -> np.ndarray:
     return colors[:, :2] / (colors.sum(1, keepdims=True) + 1e-6)
 
 
-def depth_normals(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
+def depth_normals(depth_mm: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndarray:
     """(H, W, 3) float32 unit normals of the depth map's surface (camera frame, facing the camera),
-    zero where a pixel or a neighbour has no depth or the neighbours jump by more than 5 % of the depth.
+    from central differences `step` pixels each way (one pixel apart, the sensor's depth noise
+    swamps the surface's tilt); zero where a pixel or a neighbour has no depth or the neighbours
+    jump by more than 5 % of the depth.
 
     Args:
-        depth_mm: (H, W) depth, mm, 0 = none; K: (3, 3) intrinsics.
+        depth_mm: (H, W) depth, mm, 0 = none; K: (3, 3) intrinsics; step: >= 1 pixels.
     """
     depth = np.asarray(depth_mm, np.float64)
     if depth.ndim != 2:
         raise ValueError(f"depth_mm must be (H, W), got {depth.shape}")
+    if step < 1:
+        raise ValueError(f"step must be >= 1, got {step}")
     h, w = depth.shape
     cols, rows = np.meshgrid(np.arange(w), np.arange(h))
     xyz = np.stack([(cols - K[0, 2]) * depth / K[0, 0], (rows - K[1, 2]) * depth / K[1, 1], depth], axis=-1)
     du = np.zeros_like(xyz)
     dv = np.zeros_like(xyz)
-    du[:, 1:-1] = xyz[:, 2:] - xyz[:, :-2]
-    dv[1:-1] = xyz[2:] - xyz[:-2]
+    inner_u, inner_v = np.s_[:, step:-step], np.s_[step:-step, :]
+    du[inner_u] = xyz[:, 2 * step:] - xyz[:, : -2 * step]
+    dv[inner_v] = xyz[2 * step:] - xyz[: -2 * step]
     normals = np.cross(du, dv)
     norm = np.linalg.norm(normals, axis=-1, keepdims=True)
     valid = (depth > 0) & (norm[..., 0] > 1e-9)
-    valid[:, 1:-1] &= (depth[:, 2:] > 0) & (depth[:, :-2] > 0) & (np.abs(du[:, 1:-1, 2]) < 0.05 * depth[:, 1:-1])
-    valid[1:-1] &= (depth[2:] > 0) & (depth[:-2] > 0) & (np.abs(dv[1:-1, :, 2]) < 0.05 * depth[1:-1])
-    valid[[0, -1]] = False
-    valid[:, [0, -1]] = False
+    valid[inner_u] &= (depth[:, 2 * step:] > 0) & (depth[:, : -2 * step] > 0) & (np.abs(du[inner_u][..., 2]) < 0.05 * depth[inner_u])
+    valid[inner_v] &= (depth[2 * step:] > 0) & (depth[: -2 * step] > 0) & (np.abs(dv[inner_v][..., 2]) < 0.05 * depth[inner_v])
+    valid[:step] = valid[-step:] = False
+    valid[:, :step] = valid[:, -step:] = False
     normals = np.where(valid[..., None], normals / np.maximum(norm, 1e-12), 0.0)
     # Face the camera: the normal points against the viewing ray.
     flip = (normals * xyz).sum(-1) > 0
