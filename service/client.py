@@ -198,10 +198,15 @@ class PoseClient:
             time.sleep(poll_s)
         raise TimeoutError(f"the service was not ready within {timeout_s} s")
 
-    def reload(self) -> ReloadResponse:
-        response = self._http.post("/v1/reload")
+    def reload(self, admin_token: str | None = None) -> ReloadResponse:
+        """POST /v1/reload; `admin_token` is the server's POSE_ADMIN_TOKEN (sent as a Bearer token)."""
+        response = self._http.post("/v1/reload", headers=_admin_headers(admin_token))
         _raise_for_error(response)
         return ReloadResponse.model_validate(response.json())
+
+
+def _admin_headers(admin_token: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {admin_token}"} if admin_token else {}
 
 
 class AsyncPoseClient:
@@ -254,8 +259,9 @@ class AsyncPoseClient:
     async def ready(self) -> bool:
         return (await self._http.get("/readyz")).status_code == 200
 
-    async def reload(self) -> ReloadResponse:
-        response = await self._http.post("/v1/reload")
+    async def reload(self, admin_token: str | None = None) -> ReloadResponse:
+        """POST /v1/reload; `admin_token` is the server's POSE_ADMIN_TOKEN (sent as a Bearer token)."""
+        response = await self._http.post("/v1/reload", headers=_admin_headers(admin_token))
         _raise_for_error(response)
         return ReloadResponse.model_validate(response.json())
 

@@ -407,6 +407,13 @@ def test_reload_needs_the_admin_token_and_refuses_cross_site(hardened):
     assert reloads(hardened.metrics()) == reloads(before)  # refused requests changed nothing
     ok = httpx.post(url, headers={**ADMIN, "Origin": hardened.url})
     assert ok.status_code == 200 and ok.json()["result"] == "unchanged", ok.text
+    # The Python client sends the token when given one.
+    from service.client import PoseClient, PoseServiceError
+
+    with PoseClient(hardened.url) as client:
+        assert client.reload(admin_token=TOKEN).result == "unchanged"
+        with pytest.raises(PoseServiceError):
+            client.reload()
 
 
 def test_reload_is_off_without_a_token(live_server, model_store_root):
