@@ -38,8 +38,9 @@ INTENDED_USE = """\
 - **Task**: 6D pose (R, t in mm, model -> camera) of the 8 LM-O objects (ape, can, cat, driller,
   duck, eggbox, glue, holepuncher) in 640x480 RGB-D frames, with a calibrated confidence in [0, 1].
 - **Input it was trained and calibrated for**: a detection box per object (`detections`); the
-  networks were trained on crops of 0.75 x the object's diameter. Without a box the whole-frame
-  search is far weaker (see the notes of each version).
+  networks were trained on crops of 0.75 x the object's diameter. Without boxes (since lmo@13) each
+  object is searched in crops around geometric proposals (`docs/detection_free.md`): weaker than
+  with boxes, most for neutral-coloured objects (production's `none` table below).
 - **Training data**: synthetic frames rendered by `training/synth` from the LM-O object models
   (licences: `NOTICE`); no real image was used for training. Real sensors add noise and missing
   depth the renders only approximate: check the confidence on your own frames before relying on it.
@@ -49,8 +50,11 @@ INTENDED_USE = """\
   closest-point) model-point distance is below 0.1 x the object's diameter. ms/object is the
   publish-time evaluation on a shared 2-core CPU; `docs/benchmarks.md` has controlled timings.
 - **Confidence**: a logistic model on registration evidence, fitted on the calibration split
-  (`--seed 2000`) with absent-object poses as negatives (since lmo@4); `threshold` is the
-  operating point the service uses for `confidence` filtering and fallback crops.
+  (`--seed 2000`) with absent-object poses as negatives (since lmo@4); since lmo@13 also on
+  appearance (colour and normal agreement), fitted on true, jittered, confused and background
+  boxes and box-free requests over two renderers (seeds 2000, 2001), and checked on real frames
+  with no LM-O object (`data/real_ycbv`). `threshold` is the operating point the service uses for
+  `confidence` filtering, fallback crops and the proposal search.
 """
 
 
