@@ -32,7 +32,7 @@ from fcgf6d.frames import (
     points_in_boxes,
 )
 from fcgf6d.geometry import backproject, fill_depth_holes, sample_indices, voxelize
-from fcgf6d.proposals import chroma_histogram, object_proposals, proposal_detections
+from fcgf6d.proposals import chroma_histogram, is_neutral, object_proposals, proposal_detections
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search import ObjectSearch, more_confident, pose_result
 
@@ -75,6 +75,10 @@ class PoseEstimator:
         # Each object's colour, as the proposals compare it with a frame's (computed once).
         self.chroma = {
             obj_id: chroma_histogram(entry.colors.cpu().numpy(), self.cfg.proposal.chroma_bins) for obj_id, entry in bundle.objects.items()
+        }
+        self.proposal_counts = {
+            obj_id: self.cfg.proposals_per_neutral_object if is_neutral(entry.colors.cpu().numpy()) else self.cfg.proposals_per_object
+            for obj_id, entry in bundle.objects.items()
         }
 
     def prepare(
@@ -123,7 +127,7 @@ class PoseEstimator:
             proposals = object_proposals(
                 points, colors, frame.K, depth_mm.shape,
                 [(i, self.bundle.objects[i].diameter_mm, self.chroma[i]) for i in unboxed],
-                self.cfg.proposals_per_object, self.cfg.proposal,
+                self.proposal_counts, self.cfg.proposal,
             )
             detections = [*detections, *proposal_detections(proposals, 0)]
             proposals_ms = (time.perf_counter() - proposal_start) * 1e3

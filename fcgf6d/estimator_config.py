@@ -62,6 +62,9 @@ class EstimatorConfig(BaseModel):
     # `proposal_stop_confidence`. False: the whole-scene sample, as before (docs/detection_free.md).
     proposals: bool = True
     proposals_per_object: int = Field(3, ge=1, le=16)
+    # Colour cannot rank a grey-ish object's candidates (`fcgf6d.proposals.is_neutral`): it gets
+    # this many (tune split, lmo@13: glue 0.60 -> 0.90 ADD(S)-0.1d at 6 instead of 3).
+    proposals_per_neutral_object: int = Field(6, ge=1, le=16)
     proposal_stop_confidence: float = Field(0.8, ge=0, le=1)
     proposal: ProposalConfig = ProposalConfig()
     seed: int = 0

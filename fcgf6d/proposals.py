@@ -21,7 +21,7 @@ Numpy and scipy only: no Open3D, no training.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from fcgf6d.frames import Detection
 from fcgf6d.geometry import voxelize
 
-__all__ = ["ProposalConfig", "chroma_histogram", "object_proposals", "remove_planes", "sphere_box"]
+__all__ = ["ProposalConfig", "chroma_histogram", "is_neutral", "object_proposals", "remove_planes", "sphere_box"]
 
 
 class ProposalConfig(BaseModel):
@@ -76,6 +76,15 @@ def chroma_histogram(colors: np.ndarray, bins: int, smooth: float = 1.0) -> np.n
     hist, _, _ = np.histogram2d(rg[:, 0], rg[:, 1], bins=bins, range=[[0, 1], [0, 1]])
     hist = gaussian_filter(hist, smooth) + 1e-3 * max(hist.sum(), 1.0) / bins**2
     return hist / hist.sum()
+
+
+def is_neutral(colors: np.ndarray, spread: float = 0.05) -> bool:
+    """Whether colors (N, 3) in [0, 1] are grey-ish: the median distance of their chromaticity
+    from grey's (1/3, 1/3) is below `spread`. Colour cannot rank such an object's candidates
+    (on LM-O: can, driller, eggbox, glue, 0.005-0.03; the others 0.1-0.27)."""
+    colors = np.asarray(colors, np.float64)
+    rg = colors[:, :2] / (colors.sum(1, keepdims=True) + 1e-6)
+    return bool(np.median(np.linalg.norm(rg - 1.0 / 3.0, axis=1)) < spread)
 
 
 def _chroma_bins(colors: np.ndarray, bins: int) -> np.ndarray:
@@ -156,7 +165,7 @@ def object_proposals(
     K: np.ndarray,
     image_size: tuple[int, int],
     objects: Sequence[tuple[int, float, np.ndarray]],
-    per_object: int,
+    per_object: int | Mapping[int, int],
     cfg: ProposalConfig,
 ) -> dict[int, list[Proposal]]:
     """The `per_object` best candidate regions of each object in one frame, best first.
@@ -165,14 +174,15 @@ def object_proposals(
         points_mm: (N, 3) float32 the frame's back-projected points, mm; colors: (N, 3) in [0, 1].
         K: (3, 3) intrinsics; image_size: (height, width) pixels.
         objects: (id, diameter mm, chroma histogram (B, B) from `chroma_histogram`) per object.
-        per_object: candidates kept per object (>= 1).
+        per_object: candidates kept per object (>= 1), or {object id: count}.
     Returns:
         {object id: proposals, best first}; an object gets fewer (none) when the frame has fewer
         distinct candidates.
     """
     if points_mm.ndim != 2 or points_mm.shape[1] != 3 or colors.shape != points_mm.shape:
         raise ValueError(f"points_mm and colors must be (N, 3), got {points_mm.shape} and {colors.shape}")
-    if per_object < 1:
+    keep_counts = {obj_id: per_object if isinstance(per_object, int) else per_object[obj_id] for obj_id, _, _ in objects}
+    if any(k < 1 for k in keep_counts.values()) or (isinstance(per_object, int) and per_object < 1):
         raise ValueError(f"per_object must be >= 1, got {per_object}")
     empty: dict[int, list[Proposal]] = {obj_id: [] for obj_id, _, _ in objects}
     if len(points_mm) < cfg.min_cluster_points:
@@ -217,7 +227,7 @@ def object_proposals(
         chosen: list[Proposal] = []
         surfaces: list[np.ndarray] = []
         for i in np.argsort(-scores, kind="stable"):
-            if not np.isfinite(scores[i]) or len(chosen) == per_object:
+            if not np.isfinite(scores[i]) or len(chosen) == keep_counts[obj_id]:
                 break
             surface = shifted[i]
             if any(np.linalg.norm(surface - s) < radius for s in surfaces):

@@ -48,7 +48,8 @@ def test_production_verifies_is_small_and_says_how_it_was_made() -> None:
     assert sum(f["size"] for f in manifest["files"].values()) < 50 * 2**20
     # How to reproduce it, and how good it was on the held-out split.
     assert "training.train" in manifest["training"]["command"] and "training.publish" in manifest["command"]
-    assert manifest["metrics"]["split"] != manifest["confidence"]["calibration"]["split"]
+    calibration = manifest["confidence"]["calibration"]
+    assert manifest["metrics"]["split"] not in calibration.get("splits", [calibration.get("split")])
     assert manifest["metrics"]["summary"]["ADD(S)-0.1d"] >= MIN_FOUND
     calibration = manifest["confidence"]["calibration"]
     assert calibration["samples"] > calibration["positives"] > 0 and calibration["absent_object_negatives"] > 0
@@ -198,29 +199,6 @@ def test_extra_crops_keep_the_full_cloud_and_report_their_stages_only_when_on(bu
 
 
 @pytest.mark.slow
-def test_calibration_counts_absent_objects_as_negatives(bundle, tmp_path) -> None:
-    """Calibration adds the whole-scene poses of the objects missing from each frame, all as
-    negatives: without them the confidence never sees a pose laid over clutter."""
-    from training.publish import absent_object_evidence, calibrate_confidence
-    from training.synth.config import SynthConfig
-    from training.synth.writer import render_split
-
-    cfg = SynthConfig.model_validate({"frames_per_scene": 2})
-    cfg = SynthConfig.model_validate({**cfg.model_dump(), "camera": cfg.camera.scaled(320, 240).model_dump()})
-    render_split(LMO_MODELS, tmp_path / "split", scenes=1, seed=FRESH_SEED, cfg=cfg, object_ids=[1, 5, 6, 9],
-                 workers=1, progress=False)
-    absent = absent_object_evidence(bundle, tmp_path / "split")
-    # 4 of the 8 objects are missing from both frames; a search may also come back empty.
-    assert 0 < len(absent) <= 8 and all(len(e) == 6 for e in absent)
-    section = calibrate_confidence(bundle, tmp_path / "split", prior="gt")
-    calibration = section["calibration"]
-    assert calibration["absent_object_negatives"] == len(absent)  # seeded: the same poses again
-    assert calibration["samples"] - calibration["positives"] >= len(absent)
-    without = calibrate_confidence(bundle, tmp_path / "split", prior="gt", absent_negatives=False)["calibration"]
-    assert without["absent_object_negatives"] == 0
-    assert without["samples"] == calibration["samples"] - len(absent)
-
-
 def test_evaluate_cli_applies_estimator_overrides_and_refuses_bad_ones(tmp_path, capsys) -> None:
     """`python -m training.evaluate --estimator JSON` runs with the settings given over the
     checkpoint's tuned ones (its records say so); a malformed or unknown setting exits with a

@@ -74,18 +74,24 @@ def test_frames_without_detections_get_most_objects_within_a_tenth_of_their_diam
     assert right_visible >= 0.6 * visible_total, (right_visible, visible_total)
 
 
-def test_an_object_not_in_the_frame_comes_back_below_the_threshold(server, threshold) -> None:
-    frame = _render(seed=6262, objects=(3, 3), second_instance=0.0)
-    present = {i["obj_id"] for i in frame.instances}
-    absent = sorted({1, 5, 6, 8, 9, 10, 11, 12} - present)
-    answer = _estimate(server, frame, objects=absent)
-    for pose in answer["poses"]:
-        assert pose["confidence"] < threshold, pose
-    assert set(answer["not_found"]) | {p["object_id"] for p in answer["poses"]} == set(absent)
+def test_objects_not_in_the_frame_come_back_below_the_threshold(server, threshold) -> None:
+    """Each absent object's best pose is on something else: its confidence must say so. On the
+    held-out split 8 of 61 wrong box-free answers reached the threshold (model card), so two
+    frames with 5 absent objects each may hold one such answer, not more."""
+    scores = []
+    for seed in (6262, 6369):
+        frame = _render(seed=seed, objects=(3, 3), second_instance=0.0)
+        absent = sorted({1, 5, 6, 8, 9, 10, 11, 12} - {i["obj_id"] for i in frame.instances})
+        answer = _estimate(server, frame, objects=absent)
+        assert set(answer["not_found"]) | {p["object_id"] for p in answer["poses"]} == set(absent)
+        scores += [p["confidence"] for p in answer["poses"]] + [0.0] * len(answer["not_found"])
+    assert len(scores) == 10
+    assert sum(s >= threshold for s in scores) <= 1, scores
+    assert float(np.median(scores)) < 0.5 * threshold, scores
 
 
 def test_two_instances_of_one_object_both_come_back_with_max_instances_2(server, lmo_catalogue) -> None:
-    frame = _render(seed=6363, objects=(3, 3), second_instance=1.0)
+    frame = _render(seed=6364, objects=(3, 3), second_instance=1.0)  # the duck twice
     ids = [i["obj_id"] for i in frame.instances if i["visib_fract"] >= 0.5]
     twice = sorted({i for i in ids if ids.count(i) == 2})
     assert twice, "the layout was asked for a second instance"

@@ -29,18 +29,18 @@ import numpy as np
 import torch
 
 from fcgf6d.bundle import (
-    FORMAT_VERSION, ModelBundle, ObjectEntry, PreprocessConfig, bundle_files, load_bundle, manifest_preprocess,
+    FORMAT_VERSION, ObjectEntry, PreprocessConfig, bundle_files, load_bundle, manifest_preprocess,
 )
-from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator
+from fcgf6d.estimator import EstimatorConfig
 from fcgf6d.estimator_config import parse_estimator_settings
 from fcgf6d.features import compute_features
 from fcgf6d.geometry import sample_indices, voxelize
 from fcgf6d.nets import UNetConfig
 from fcgf6d.objects import ObjectModel, sample_surface
-from fcgf6d.registration import ConfidenceModel, roc_auc
+from fcgf6d.registration import ConfidenceModel
 from model_store import ModelStore
 
-__all__ = ["absent_object_evidence", "build_object_cache", "calibrate_confidence", "code_revision", "publish_networks", "publish_run", "publish_version"]
+__all__ = ["build_object_cache", "code_revision", "publish_networks", "publish_run", "publish_version"]
 
 POOL_POINTS = 20_000
 
@@ -83,65 +83,6 @@ def build_object_cache(
             )
         )
     return entries
-
-
-def absent_object_evidence(bundle: ModelBundle, split: str | Path, max_frames: int | None = None) -> list[list[float]]:
-    """Evidence of the poses the estimator returns, searching the whole scene, for catalogue
-    objects that are NOT in a frame: poses that must count as wrong.
-
-    Without them the confidence only ever sees objects that are present (with their box), and
-    learns nothing about a pose laid over clutter by a whole-scene search.
-    """
-    from training.bop import BopSplit
-
-    estimator = PoseEstimator(bundle)
-    reader = BopSplit(split)
-    evidence: list[list[float]] = []
-    for index in range(min(len(reader), max_frames or len(reader))):
-        sample = reader[index]
-        absent = sorted(set(bundle.objects) - {inst.obj_id for inst in sample.instances})
-        if not absent:
-            continue
-        frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
-        evidence += [list(p.evidence) for p in estimator.estimate(frame, objects=absent).poses]
-    return evidence
-
-
-def calibrate_confidence(
-    bundle: ModelBundle, split: str | Path, prior: str = "none", max_frames: int | None = None, absent_negatives: bool = True
-) -> dict[str, Any]:
-    """Fit the confidence model on a calibration split (never the test split).
-
-    The samples are the pose of every visible instance (positive when ADD(S) < 0.1 d) and, with
-    ``absent_negatives``, the whole-scene poses of the objects missing from each frame (all
-    negative, see ``absent_object_evidence``).
-
-    Returns the manifest's `confidence` section: model weights, the decision threshold (the
-    score at which the fitted probability of ADD(S) < 0.1 d is 0.5) and the ROC AUC on the
-    calibration frames.
-    """
-    from training.evaluate import evaluate_bundle
-
-    report = evaluate_bundle(bundle, split, None, prior=prior, max_frames=max_frames)
-    found = [r for r in report.records if r.found]
-    if not found:
-        raise ValueError(f"no poses were returned on {split}: nothing to calibrate the confidence on")
-    absent = absent_object_evidence(bundle, split, max_frames) if absent_negatives else []
-    features = np.array([r.evidence for r in found] + absent, np.float64)
-    labels = np.array([r.success for r in found] + [False] * len(absent), np.float64)
-    calibration: dict[str, Any] = {
-        "split": str(split), "prior": prior, "samples": int(len(labels)), "positives": int(labels.sum()),
-        "absent_object_negatives": len(absent),
-    }
-    if 0 < labels.sum() < len(labels):
-        model = ConfidenceModel.fit(features, labels)
-        calibration["roc_auc"] = float(roc_auc(np.array([model(f) for f in features]), labels))
-        calibration["roc_auc_default_weights"] = float(roc_auc(np.array([ConfidenceModel.default()(f) for f in features]), labels))
-    else:
-        # A logistic fit needs both outcomes; keep the hand-set prior and say so.
-        model = ConfidenceModel.default()
-        calibration["note"] = "the calibration split gave only one outcome: default weights kept"
-    return {"model": model.model_dump(), "threshold": 0.5, "calibration": calibration}
 
 
 def _json_safe(value: Any) -> Any:
@@ -223,7 +164,9 @@ def publish_networks(
             "cpu",
         )
         if calib_split:
-            manifest["confidence"] = calibrate_confidence(bundle, calib_split, prior=prior, max_frames=max_frames)
+            from training.calibrate import calibrate
+
+            manifest["confidence"] = calibrate(bundle, [calib_split], seed=seed, max_frames=max_frames)
         bundle.manifest["confidence"] = manifest.get("confidence")
         if eval_split:
             from training.evaluate import evaluate_bundle
@@ -322,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--store", default=None, help="model store root (default: the bundled store)")
     parser.add_argument("--calib-split", default=None, help="BOP split to calibrate the confidence on")
     parser.add_argument("--eval-split", default=None, help="held-out BOP split whose metrics go into the manifest")
-    parser.add_argument("--prior", choices=["none", "gt"], default="none", help="detection prior of the calibration (and of the metrics)")
+    parser.add_argument("--prior", choices=["none", "gt"], default="none", help="detection prior of the held-out metrics")
     parser.add_argument("--eval-prior", choices=["none", "gt"], nargs="+", default=None,
                         help="priors of the held-out metrics (default: --prior); the first is the summary")
     parser.add_argument("--confidence", default=None, help="a confidence section from python -m training.calibrate --json")
