@@ -51,8 +51,9 @@ def test_production_verifies_is_small_and_says_how_it_was_made() -> None:
     calibration = manifest["confidence"]["calibration"]
     assert manifest["metrics"]["split"] not in calibration.get("splits", [calibration.get("split")])
     assert manifest["metrics"]["summary"]["ADD(S)-0.1d"] >= MIN_FOUND
-    calibration = manifest["confidence"]["calibration"]
-    assert calibration["samples"] > calibration["positives"] > 0 and calibration["absent_object_negatives"] > 0
+    fit = manifest["confidence"]["calibration"]["fit"]  # training.calibrate's report
+    assert fit["samples"] > fit["right"] > 0 and fit["per_kind"]["no_box"]["samples"] > fit["per_kind"]["no_box"]["right"]
+    assert manifest["confidence"]["calibration"]["real_negatives"]["decoy_boxes"]["answers"] > 0
     assert 0.0 < manifest["confidence"]["threshold"] < 1.0
     # Production serves full-resolution crops on measured depth, as its networks were trained.
     assert (manifest["preprocess"]["crop_resolution"], manifest["preprocess"]["measured_depth"]) == ("full", "kept")
