@@ -275,9 +275,10 @@ class PoseEstimator:
                 not_found.append(entry.id)
         if not refine:
             timings.pop("refine")
-        if not self.cfg.recentre:
+        # The extra-crop stages exist only where they can run: on checkpoints that cut crops.
+        if not (self.cfg.recentre and scene.crop_source is not None):
             timings.pop("recentre")
-        if not self.cfg.fallback:
+        if not (self.cfg.fallback and scene.crop_source is not None):
             timings.pop("fallback")
         timings.pop("proposal_crops")
         if searched_free is not None:

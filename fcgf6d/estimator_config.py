@@ -13,21 +13,28 @@ __all__ = ["EstimatorConfig", "parse_estimator_settings"]
 
 
 class EstimatorConfig(BaseModel):
-    """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint."""
+    """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint.
+
+    The defaults are production's (`lmo@13`); a checkpoint's manifest (`estimator`) narrows them
+    for that model, and the service's settings (`POSE_ESTIMATOR__*`) win over both. Until lmo@13
+    the defaults were the paper's (10,000 uniform iterations, mutual matches, one hypothesis, no
+    fallback): versions whose manifests left such a field unset now run with these (lmo@1-9 fall
+    back, lmo@1-2 sample compatible triples, lmo@1 verifies 8 hypotheses).
+    """
 
     model_config = ConfigDict(extra="forbid")
 
     registration_backend: str = Field("torch", pattern="^(torch|open3d)$")
-    ransac_iterations: int = Field(10_000, ge=10)
+    ransac_iterations: int = Field(3_000, ge=10)
     inlier_voxels: float = Field(2.0, gt=0, description="RANSAC inlier distance in voxels")
     matching_budget_mb: float = Field(64.0, gt=0)
     # 1 = mutual nearest neighbours (the paper); k > 1 keeps each object point's k nearest scene
     # points (for weaker features: k = 8 doubled ADD(S)-0.1d of the CPU demo model on its
     # calibration renders, so its checkpoint records it, see PoseEstimator).
-    matching_top_k: int = Field(1, ge=1)
+    matching_top_k: int = Field(8, ge=1)
     # > 1: RANSAC keeps this many distinct poses and the one of highest confidence (visible-surface
     # agreement with the depth, inliers, residuals) wins; 1 = the pose with most inliers (paper).
-    hypotheses: int = Field(1, ge=1, le=64)
+    hypotheses: int = Field(8, ge=1, le=64)
     # With refine: ICP on this many of the most confident candidates, then the best refined one
     # wins. All of them by default: on the held-out split ICP on all 8 gave 0.39 ADD(S)-0.1d
     # against 0.37 unrefined at 3x the time, while ICP on the top 1-4 gained nothing.
@@ -35,7 +42,7 @@ class EstimatorConfig(BaseModel):
     # "compatible": RANSAC draws distance-compatible triples (fcgf6d.registration.sampling);
     # with top-8 matching in crops it lifted ADD(S)-0.1d on the calibration split from 0.37 to
     # 0.46-0.50 (lmo@2 networks, GT boxes, three RANSAC seeds).
-    sampling: Literal["uniform", "compatible"] = "uniform"
+    sampling: Literal["uniform", "compatible"] = "compatible"
     # Objects solved at once in threads (matching, RANSAC and verification of one object per
     # thread; the RANSAC's CPU ops are single-threaded by design, see ransac_torch).
     solve_threads: int = Field(1, ge=1, le=64)
@@ -51,7 +58,7 @@ class EstimatorConfig(BaseModel):
     # wrong: the crop may sit off the object), crops of the same box at other centres
     # (`fcgf6d.crops.fallback_centres`) are searched too, each re-centred when `recentre` is on,
     # and the most confident pose wins. Held-out, lmo@9: about one crop in seven falls back.
-    fallback: bool = False
+    fallback: bool = True
     fallback_ray_quantiles: list[Annotated[float, Field(ge=0, le=1)]] = [0.5]
     fallback_depth_bands: list[tuple[Annotated[float, Field(ge=0, le=1)], Annotated[float, Field(ge=0, le=1)]]] = [(0.5, 1.0)]
     icp_iterations: int = Field(30, ge=1)

@@ -213,6 +213,10 @@ def _publish_tiny(store_root: Path, catalogue, frames, seed: int, promote: str |
         "seed": seed,
         "command": "tests/conftest.py",
         "code_revision": "test",
+        # The memorised caches suit the paper's matching (mutual nearest neighbours, the pose with
+        # most inliers): the manifest narrows the production defaults for this model, as a real
+        # checkpoint's does.
+        "estimator": {"matching_top_k": 1, "hypotheses": 1, "sampling": "uniform", "ransac_iterations": 10_000, "fallback": False},
     }
     files = bundle_files(scene_net, object_net, build_object_cache(object_net, catalogue, preprocess, seed=seed))
     bundle = load_bundle(

@@ -326,7 +326,9 @@ def test_a_doubtful_crop_falls_back_to_crops_at_other_centres(scene) -> None:
     diameter = bundle.objects[twice].diameter_mm
     answers = {}
     for fallback in (False, True):
-        estimator = _OracleCrops(bundle, EstimatorConfig(ransac_iterations=3000, fallback=fallback), oracle)
+        estimator = _OracleCrops(
+            bundle, EstimatorConfig(ransac_iterations=3000, matching_top_k=1, hypotheses=1, sampling="uniform", fallback=fallback), oracle
+        )
         prepared = estimator.prepare(rgbd, [det], objects=[twice])
         assert (prepared.crop_source is not None) == fallback
         for first_pass in ("random", "oracle"):
