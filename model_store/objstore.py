@@ -32,8 +32,8 @@ from .backend import KeyInfo, LocalBackend, StorageBackend, is_s3_uri
 from .errors import Corrupt, ModelStoreError, NotFound
 from .fsio import sha256_file
 from .layout import ALIASES_NAME, TMP_PREFIX, VERSIONS_DIR, GcReport, Ref, ResolvedVersion, default_root
-from .manifest import build_manifest, check_content, check_import, parse_manifest
-from .names import LATEST, MANIFEST_NAME, check_alias, check_file_name, check_model_name, is_version_dir_name, parse_ref
+from .manifest import build_manifest, check_import, parse_manifest
+from .names import LATEST, MANIFEST_NAME, check_alias, check_model_name, is_version_dir_name, parse_ref
 from .staging import STALE_TMP_S, FileSource, collect_files
 from .store import ModelStore
 
@@ -205,24 +205,8 @@ class ObjectStore(ModelStore):
             raise Corrupt(resolved.ref, problems)
         return manifest
 
-    def read_bytes(self, ref: Ref, filename: str, *, verify: bool = True) -> bytes:
-        resolved = self.resolve(ref)
-        check_file_name(filename)
-        spec = None
-        if verify:
-            spec = self.read_manifest(resolved)["files"].get(filename)
-            if spec is None:
-                raise NotFound(f"{resolved.ref} has no file {filename!r}")
-        try:
-            data = self.backend.read_bytes(f"{resolved.path}/{filename}")
-        except FileNotFoundError:
-            if spec is not None:
-                raise Corrupt(resolved.ref, {filename: "missing"}) from None
-            raise NotFound(f"{resolved.ref} has no file {filename!r}") from None
-        problem = check_content(data, spec) if spec is not None else None
-        if problem:
-            raise Corrupt(resolved.ref, {filename: problem})
-        return data
+    def _file_bytes(self, resolved: ResolvedVersion, filename: str) -> bytes:
+        return self.backend.read_bytes(f"{resolved.path}/{filename}")
 
     def _tensor_source(self, resolved: ResolvedVersion, filename: str, verify: bool) -> bytes | Path:
         return self.read_bytes(resolved, filename, verify=verify)  # objects are always read whole

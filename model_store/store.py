@@ -191,7 +191,7 @@ class ModelStore:
             if spec is None:
                 raise NotFound(f"{resolved.ref} has no file {filename!r}")
         try:
-            data = (resolved.path / filename).read_bytes()
+            data = self._file_bytes(resolved, filename)
         except FileNotFoundError:
             if spec is not None:
                 raise Corrupt(resolved.ref, {filename: "missing"}) from None
@@ -200,6 +200,10 @@ class ModelStore:
         if problem:
             raise Corrupt(resolved.ref, {filename: problem})
         return data
+
+    def _file_bytes(self, resolved: ResolvedVersion, filename: str) -> bytes:
+        """A version's file as stored (FileNotFoundError when absent); `read_bytes` checks it."""
+        return (resolved.path / filename).read_bytes()
 
     def read_json(self, ref: Ref, filename: str, *, verify: bool = True) -> Any:
         """Parse a JSON file of a version (e.g. ``objects.json``); see `read_bytes`."""
