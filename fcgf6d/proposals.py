@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 
 from fcgf6d.frames import Detection
 from fcgf6d.geometry import voxelize
+from fcgf6d.registration.appearance import chromaticity
 
 __all__ = ["ProposalConfig", "chroma_histogram", "is_neutral", "object_proposals", "remove_planes", "sphere_box"]
 
@@ -71,8 +72,7 @@ def chroma_histogram(colors: np.ndarray, bins: int, smooth: float = 1.0) -> np.n
     colors = np.asarray(colors, np.float64)
     if colors.ndim != 2 or colors.shape[1] != 3:
         raise ValueError(f"colors must be (N, 3), got {colors.shape}")
-    total = colors.sum(1) + 1e-6
-    rg = np.clip(colors[:, :2] / total[:, None], 0.0, 1.0 - 1e-9)
+    rg = np.clip(chromaticity(colors), 0.0, 1.0 - 1e-9)
     hist, _, _ = np.histogram2d(rg[:, 0], rg[:, 1], bins=bins, range=[[0, 1], [0, 1]])
     hist = gaussian_filter(hist, smooth) + 1e-3 * max(hist.sum(), 1.0) / bins**2
     return hist / hist.sum()
@@ -82,16 +82,12 @@ def is_neutral(colors: np.ndarray, spread: float = 0.05) -> bool:
     """Whether colors (N, 3) in [0, 1] are grey-ish: the median distance of their chromaticity
     from grey's (1/3, 1/3) is below `spread`. Colour cannot rank such an object's candidates
     (on LM-O: can, driller, eggbox, glue, 0.005-0.03; the others 0.1-0.27)."""
-    colors = np.asarray(colors, np.float64)
-    rg = colors[:, :2] / (colors.sum(1, keepdims=True) + 1e-6)
-    return bool(np.median(np.linalg.norm(rg - 1.0 / 3.0, axis=1)) < spread)
+    return bool(np.median(np.linalg.norm(chromaticity(colors) - 1.0 / 3.0, axis=1)) < spread)
 
 
 def _chroma_bins(colors: np.ndarray, bins: int) -> np.ndarray:
     """(N, 2) int bin indices of the chromaticities of colors (N, 3)."""
-    total = colors.sum(1) + 1e-6
-    rg = np.clip(colors[:, :2] / total[:, None], 0.0, 1.0 - 1e-9)
-    return (rg * bins).astype(np.int64)
+    return (np.clip(chromaticity(colors), 0.0, 1.0 - 1e-9) * bins).astype(np.int64)
 
 
 def remove_planes(points_mm: np.ndarray, cfg: ProposalConfig, rng: np.random.Generator) -> np.ndarray:
