@@ -108,6 +108,22 @@ def visible_surface_agreement(
         violation_ratio: share of visible points with ``z < depth - tol_mm`` (free space).
         n_visible: number of visible points (the denominator; both ratios are 0 when it is 0).
     """
+    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
+    if visible is None:
+        return 0.0, 0.0, 0
+    _, _, _, z, measured = visible
+    agree = np.abs(z - measured) <= tol_mm
+    violation = z < measured - tol_mm
+    return float(agree.mean()), float(violation.mean()), len(z)
+
+
+def _visible_projection(
+    points_mm: np.ndarray, normals: np.ndarray | None, R: np.ndarray, t: np.ndarray, depth_mm: np.ndarray, K: np.ndarray,
+    tol_mm: float, spacing_mm: float | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The visible model points (see `visible_surface_agreement`, whose arguments these are):
+    their indices (V,) into `points_mm`, pixel rows and cols (V,), model depths z (V,) and
+    measured depths (V,), mm; None when none is visible."""
     points = np.asarray(points_mm, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points_mm must be (N, 3), got {points.shape}")
@@ -119,24 +135,6 @@ def visible_surface_agreement(
         raise ValueError(f"K must be (3, 3), got {K.shape}")
     if tol_mm <= 0:
         raise ValueError(f"tol_mm must be positive, got {tol_mm}")
-    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3)
-
-    visible = _visible_projection(points, normals, R, t, depth, K, tol_mm, spacing_mm)
-    if visible is None:
-        return 0.0, 0.0, 0
-    _, _, _, z, measured = visible
-    agree = np.abs(z - measured) <= tol_mm
-    violation = z < measured - tol_mm
-    return float(agree.mean()), float(violation.mean()), len(z)
-
-
-def _visible_projection(
-    points: np.ndarray, normals: np.ndarray | None, R: np.ndarray, t: np.ndarray, depth: np.ndarray, K: np.ndarray,
-    tol_mm: float, spacing_mm: float | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """The visible model points (see `visible_surface_agreement`): their indices (V,) into
-    `points`, pixel rows and cols (V,), model depths z (V,) and measured depths (V,), mm; None
-    when none is visible."""
     R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3)
     cam = points @ R.T + t
     keep = cam[:, 2] > 1e-6
@@ -220,9 +218,8 @@ def pose_evidence(
         spacing_mm: the model points' `point_spacing_mm`, if known.
         colors: (N, 3) model colours in [0, 1]; observation: the frame's image and normals.
     """
-    points = np.asarray(points_mm, dtype=np.float64)
-    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3)
-    visible = _visible_projection(points, normals, R, t, np.asarray(depth_mm), np.asarray(K, np.float64), tol_mm, spacing_mm)
+    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
+    R = np.asarray(R, dtype=np.float64)
     agree_ratio = violation_ratio = colour = normal = 0.0
     n_visible = 0
     if visible is not None:
