@@ -38,8 +38,9 @@ def search_proposals(
     seed: int,
     timings: dict[str, float],
     should_stop: Callable[[], bool] | None = None,
-) -> dict[int, list[PoseResult]]:
-    """Every pose candidate (one per searched proposal crop) of each object of `searches`.
+) -> dict[int, dict[int, PoseResult | None]]:
+    """Each object's pose candidates by proposal rank, {rank: its crop's pose, or None where the
+    crop gave none}, with the ranks searched, for every object of `searches`.
 
     Args:
         searches: {object id: its ObjectSearch}; scene: prepared with `proposals` (rank-0 crops
@@ -51,14 +52,14 @@ def search_proposals(
         should_stop: checked before each crop's network pass and search; True raises `Cancelled`.
     """
     assert scene.proposals is not None and scene.crop_source is not None
-    candidates: dict[int, list[PoseResult]] = {obj_id: [] for obj_id in searches}
+    candidates: dict[int, dict[int, PoseResult | None]] = {obj_id: {} for obj_id in searches}
     ranked: list[tuple[SceneCrop, torch.Tensor]] = list(zip(scene.crops, scene_feats.crops))
     ranks = max((len(p) for p in scene.proposals.values()), default=0)
     for rank in range(ranks):
         if rank > 0:
             unsettled = {
                 obj_id for obj_id, found in candidates.items()
-                if max_instances > 1 or not any(p.confidence >= stop_confidence for p in found)
+                if max_instances > 1 or not any(p is not None and p.confidence >= stop_confidence for p in found.values())
             }
             dets = [d for d in proposal_detections(scene.proposals, rank) if d.object_id in unsettled]
             if not dets:
@@ -66,18 +67,25 @@ def search_proposals(
             _stop_if(should_stop, rank)
             start = time.perf_counter()
             rng = np.random.default_rng(seed + rank)
-            crops = [c for d in dets if (c := cut_crop(*scene.crop_source, None, d, bundle, rng)) is not None]
+            crops = []
+            for det in dets:
+                crop = cut_crop(*scene.crop_source, None, det, bundle, rng)
+                if crop is None:
+                    candidates[det.object_id][rank] = None
+                else:
+                    crops.append(crop)
             ranked = list(zip(crops, cloud_features(crops)))
             timings["proposal_crops"] += (time.perf_counter() - start) * 1e3
         for crop, feats in ranked:
             _stop_if(should_stop, rank)
             search = searches.get(crop.object_id)
-            if search is None or not crop.in_box.any():
+            if search is None:
                 continue
-            region_mm, region_feats, _ = in_box_region(crop, feats)
-            best = search.best(scene, region_mm, region_feats, np.arange(len(region_mm)))
-            if best is not None:
-                candidates[crop.object_id].append(pose_result(search.entry, 0, best))
+            best = None
+            if crop.in_box.any():
+                region_mm, region_feats, _ = in_box_region(crop, feats)
+                best = search.best(scene, region_mm, region_feats, np.arange(len(region_mm)))
+            candidates[crop.object_id][rank] = None if best is None else pose_result(search.entry, 0, best)
     return candidates
 
 
@@ -87,13 +95,13 @@ def _stop_if(should_stop: Callable[[], bool] | None, rank: int) -> None:
 
 
 def choose_instances(
-    entry: ObjectEntry, candidates: Sequence[PoseResult], max_instances: int, min_confidence: float, instance_threshold: float
+    entry: ObjectEntry, candidates: Sequence[PoseResult | None], max_instances: int, min_confidence: float, instance_threshold: float
 ) -> list[PoseResult]:
-    """Up to `max_instances` of one object's candidates, most confident first: each at least
-    half a diameter from those kept (else it is the same instance found twice), the first at
-    least `min_confidence`, later ones also at least `instance_threshold`."""
+    """Up to `max_instances` of one object's candidates (None: a crop without a pose), most
+    confident first: each at least half a diameter from those kept (else it is the same instance
+    found twice), the first at least `min_confidence`, later ones also at least `instance_threshold`."""
     chosen: list[PoseResult] = []
-    for pose in sorted(candidates, key=lambda p: -p.confidence):
+    for pose in sorted((p for p in candidates if p is not None), key=lambda p: -p.confidence):
         if len(chosen) == max_instances or pose.confidence < min_confidence or (chosen and pose.confidence < instance_threshold):
             break
         if any(np.linalg.norm(pose.t - kept.t) < 0.5 * entry.diameter_mm for kept in chosen):

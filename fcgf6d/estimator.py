@@ -307,7 +307,7 @@ class PoseEstimator:
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry in entries:
-            chosen = choose_instances(entry, candidates[entry.id], max_instances, min_confidence, self.instance_threshold)
+            chosen = choose_instances(entry, list(candidates[entry.id].values()), max_instances, min_confidence, self.instance_threshold)
             poses.extend(chosen)
             if not chosen:
                 not_found.append(entry.id)

@@ -12,26 +12,24 @@ import contextlib
 import json
 import os
 import uuid
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from . import fsio
 from .backend import is_s3_uri
-from .errors import Corrupt, InvalidFileName, ModelStoreError, NotFound
+from .errors import Corrupt, ModelStoreError, NotFound
 from .layout import ALIASES_NAME, LOCK_NAME, TMP_PREFIX, TRASH_PREFIX, VERSIONS_DIR
 from .layout import GcReport, Ref, ResolvedVersion, default_root, read_aliases, version_numbers
-from .manifest import build_manifest, check_content, check_files, check_import, parse_manifest
-from .names import LATEST, MANIFEST_NAME, check_alias, check_file_name, check_model_name, parse_ref
+from .manifest import build_manifest, check_files, check_import, parse_manifest
+from .names import LATEST, MANIFEST_NAME, check_alias, check_model_name, parse_ref
+from .reading import VersionReader
 from .staging import STALE_TMP_S, FileSource, clean_leftovers, collect_files, stage_files
-
-if TYPE_CHECKING:
-    import torch
 
 __all__ = ["ModelStore", "ResolvedVersion", "GcReport", "default_root"]
 
 
-class ModelStore:
+class ModelStore(VersionReader):
     """Models published by training and read by the service, under one root folder.
 
     Safe for concurrent use by several processes and hosts sharing the root (writers
@@ -172,78 +170,9 @@ class ModelStore:
             raise Corrupt(resolved.ref, problems)
         return manifest
 
-    def read_bytes(self, ref: Ref, filename: str, *, verify: bool = True) -> bytes:
-        """The content of one file of a version.
-
-        Args:
-            verify: check the bytes read against the manifest's size and sha256 (one read:
-                what is checked is what is returned). Pass False only when the caller
-                verified this very `ResolvedVersion` already.
-
-        Raises:
-            NotFound: the version has no such file. Corrupt: it does not match the manifest.
-        """
-        resolved = self.resolve(ref)
-        check_file_name(filename)
-        spec = None
-        if verify:
-            spec = self.read_manifest(resolved)["files"].get(filename)
-            if spec is None:
-                raise NotFound(f"{resolved.ref} has no file {filename!r}")
-        try:
-            data = self._file_bytes(resolved, filename)
-        except FileNotFoundError:
-            if spec is not None:
-                raise Corrupt(resolved.ref, {filename: "missing"}) from None
-            raise NotFound(f"{resolved.ref} has no file {filename!r}") from None
-        problem = check_content(data, spec) if spec is not None else None
-        if problem:
-            raise Corrupt(resolved.ref, {filename: problem})
-        return data
-
     def _file_bytes(self, resolved: ResolvedVersion, filename: str) -> bytes:
         """A version's file as stored (FileNotFoundError when absent); `read_bytes` checks it."""
         return (resolved.path / filename).read_bytes()
-
-    def read_json(self, ref: Ref, filename: str, *, verify: bool = True) -> Any:
-        """Parse a JSON file of a version (e.g. ``objects.json``); see `read_bytes`."""
-        resolved = self.resolve(ref)
-        try:
-            return json.loads(self.read_bytes(resolved, filename, verify=verify))
-        except ValueError as exc:
-            raise Corrupt(resolved.ref, {filename: f"not valid JSON ({exc})"}) from None
-
-    def load_tensors(
-        self, ref: Ref, filename: str, device: str | torch.device = "cpu", *, verify: bool = True
-    ) -> dict[str, torch.Tensor]:
-        """Load a safetensors file of a version: tensor name -> tensor on `device`.
-
-        Nothing is unpickled. With `verify` (default) the file's bytes are checked against
-        the manifest before they are parsed, so memory briefly holds the file twice.
-
-        Raises:
-            InvalidFileName: not a ``.safetensors`` file. ValueError: bad or unavailable
-            device. NotFound / Corrupt: as `read_bytes`; also when it does not parse.
-        """
-        import safetensors.torch
-        import torch
-
-        check_file_name(filename)
-        if not filename.endswith(".safetensors"):
-            raise InvalidFileName(f"load_tensors reads .safetensors files only, got {filename!r}")
-        try:
-            target = torch.device(device)
-        except (RuntimeError, TypeError) as exc:
-            raise ValueError(f"invalid device {device!r}: {exc}") from None
-        if target.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"device {device!r} requested but CUDA is not available")
-        resolved = self.resolve(ref)
-        source = self._tensor_source(resolved, filename, verify)
-        try:
-            tensors = safetensors.torch.load(source) if isinstance(source, bytes) else safetensors.torch.load_file(source)
-        except Exception as exc:  # safetensors raises its own SafetensorError, and others
-            raise Corrupt(resolved.ref, {filename: f"not a valid safetensors file ({exc})"}) from None
-        return {key: value.to(target) for key, value in tensors.items()}
 
     def _tensor_source(self, resolved: ResolvedVersion, filename: str, verify: bool) -> bytes | Path:
         """What `load_tensors` parses: the verified bytes, or the file itself when not verifying."""
@@ -282,23 +211,35 @@ class ModelStore:
         check_model_name(name)
         entries = collect_files(files)
         build_manifest(name, 1, {}, manifest)  # fail on a bad manifest before writing anything
+        with self._staging(name) as (model_dir, tmp):
+            specs = stage_files(tmp, entries)
+            version = self._rename_into_place(name, model_dir, tmp, specs, manifest)
+        self._seal(model_dir, version)
+        return version
+
+    @contextlib.contextmanager
+    def _staging(self, name: str) -> Iterator[tuple[Path, Path]]:
+        """(the model folder, a fresh ``.tmp-*`` folder in it) to stage a version in; the
+        folder is removed when the block raises (a crash leaves it for `gc`)."""
         model_dir = self._model_dir(name, must_exist=False)
-        versions_dir = model_dir / VERSIONS_DIR
-        versions_dir.mkdir(parents=True, exist_ok=True)
+        (model_dir / VERSIONS_DIR).mkdir(parents=True, exist_ok=True)
         tmp = model_dir / f"{TMP_PREFIX}{uuid.uuid4().hex}"
         tmp.mkdir()
         try:
-            specs = stage_files(tmp, entries)
-            version = self._rename_into_place(name, model_dir, tmp, specs, manifest)
+            yield model_dir, tmp
         except BaseException:
-            with contextlib.suppress(OSError):
-                fsio.remove_tree(tmp)
+            if tmp.exists():
+                with contextlib.suppress(OSError):
+                    fsio.remove_tree(tmp)
             raise
+
+    def _seal(self, model_dir: Path, version: int) -> None:
+        """Make a version renamed into place read-only and durable."""
+        versions_dir = model_dir / VERSIONS_DIR
         os.chmod(versions_dir / str(version), fsio.READ_ONLY_DIR)
         fsio.fsync_dir(versions_dir)
         fsio.fsync_dir(model_dir)
         fsio.fsync_dir(self.root)  # the model folder may be new
-        return version
 
     def _rename_into_place(
         self, name: str, model_dir: Path, tmp: Path, specs: dict[str, dict[str, Any]], manifest: Mapping[str, Any]
@@ -337,27 +278,17 @@ class ModelStore:
         """
         check_model_name(name)
         check_import(name, version, manifest_bytes, files)
-        model_dir = self._model_dir(name, must_exist=False)
-        versions_dir = model_dir / VERSIONS_DIR
-        versions_dir.mkdir(parents=True, exist_ok=True)
-        tmp = model_dir / f"{TMP_PREFIX}{uuid.uuid4().hex}"
-        tmp.mkdir()
-        try:
+        with self._staging(name) as (model_dir, tmp):
             stage_files(tmp, [*files.items(), (MANIFEST_NAME, manifest_bytes)])
             fsio.fsync_dir(tmp)
             with self._lock(model_dir):
                 try:
-                    os.rename(tmp, versions_dir / str(version))
+                    os.rename(tmp, model_dir / VERSIONS_DIR / str(version))
                 except OSError as exc:
                     if fsio.is_rename_collision(exc):
                         raise ModelStoreError(f"{name}@{version} is taken in {self.root}") from None
                     raise
-        except BaseException:
-            if tmp.exists():
-                fsio.remove_tree(tmp)
-            raise
-        os.chmod(versions_dir / str(version), fsio.READ_ONLY_DIR)
-        fsio.fsync_dir(versions_dir)
+        self._seal(model_dir, version)
 
     def promote(self, name: str, version: int | str, alias: str, *, verify: bool = True) -> ResolvedVersion:
         """Point `alias` of `name` at `version` (a number, ``latest`` or another alias).

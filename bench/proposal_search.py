@@ -1,0 +1,169 @@
+"""Benchmark: the box-free search's stop rule, proposals per object and per-crop cost, on a BOP split.
+
+Each frame is asked for every catalogue object without detections, as a client without a
+detector asks (`max_instances` 1). Every object's first `--max-rank` proposal crops are searched
+(no early stop), and each crop's pose is scored against the frame's instances of that object
+(ADD(S) < 0.1 d of the nearest) and kept with its confidence. Because a crop's pose does not
+depend on which other crops were searched, any stop rule can then be replayed exactly: for each
+(proposals per object, per grey-ish object, stop confidence) the table gives the share of present
+objects answered within 0.1 d, the absent objects answered at or above the calibrated threshold,
+and the crops searched per frame (the cost: one search plus, after rank 0, one crop's share of a
+batched network pass).
+
+    python bench/proposal_search.py --split data/lmo_tune2 [--estimator '{"hypotheses": 4}'] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fcgf6d.detection_free import search_proposals  # noqa: E402
+from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator  # noqa: E402
+from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
+from fcgf6d.metrics import format_table  # noqa: E402
+from fcgf6d.proposals import is_neutral  # noqa: E402
+from fcgf6d.search import ObjectSearch  # noqa: E402
+from model_store import ModelStore, default_root  # noqa: E402
+from records import record, write_records  # noqa: E402
+from training.bop import BopSplit  # noqa: E402
+from training.evaluate import load_bundle_from_store, score_instance  # noqa: E402
+
+
+@dataclass
+class Trace:
+    """One object asked for in one frame: per searched rank, the crop's (confidence, success)."""
+
+    frame: int
+    obj_id: int
+    present: bool
+    neutral: bool
+    ranks: list[tuple[float, bool]]
+
+
+def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -> tuple[list[Trace], dict[str, float]]:
+    """Every object's per-rank candidates on each frame, and the summed stage timings (ms)."""
+    bundle = estimator.bundle
+    reader = BopSplit(split)
+    traces: list[Trace] = []
+    totals: dict[str, float] = {"frames": 0.0, "crops": 0.0}
+    for index in range(min(len(reader), max_frames or len(reader))):
+        sample = reader[index]
+        frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
+        start = time.perf_counter()
+        scene = estimator.prepare(frame, [], objects=sorted(bundle.objects))
+        network_start = time.perf_counter()
+        feats = estimator.scene_features([scene])[0]
+        totals["network_ms"] = totals.get("network_ms", 0.0) + (time.perf_counter() - network_start) * 1e3
+        timings = dict.fromkeys(("registration", "refine", "proposal_crops"), 0.0)
+        searches = {
+            oid: ObjectSearch(bundle, estimator.cfg, estimator.confidence_model, entry, estimator._cloud_features, False, timings)
+            for oid, entry in bundle.objects.items()
+        }
+        candidates = search_proposals(bundle, searches, estimator._cloud_features, scene, feats, 1, 1.01, estimator.cfg.seed, timings)
+        totals["total_ms"] = totals.get("total_ms", 0.0) + (time.perf_counter() - start) * 1e3
+        for stage in ("preprocess", "proposals"):
+            totals[f"{stage}_ms"] = totals.get(f"{stage}_ms", 0.0) + scene.timings_ms.get(stage, 0.0)
+        for stage, ms in timings.items():
+            totals[f"{stage}_ms"] = totals.get(f"{stage}_ms", 0.0) + ms
+        totals["frames"] += 1
+        for oid, by_rank in candidates.items():
+            entry = bundle.objects[oid]
+            instances = [i for i in sample.instances if i.obj_id == oid and i.visib_fract >= 0.1]
+            ranks: list[tuple[float, bool]] = []
+            for rank in range(max(by_rank, default=-1) + 1):
+                pose = by_rank.get(rank)
+                if pose is None:
+                    ranks.append((0.0, False))
+                    continue
+                totals["crops"] += 1
+                ok = any(
+                    score_instance(0, 0, inst, entry, pose.R, pose.t, pose.confidence, 0.0, 0.0).success for inst in instances
+                )
+                ranks.append((pose.confidence, ok))
+            traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks))
+    return traces, totals
+
+
+def replay(traces: list[Trace], per_object: int, per_neutral: int, stop: float, threshold: float) -> dict[str, float]:
+    """The stop rule (per_object, per_neutral, stop) replayed on the traces."""
+    success, false_pos, crops, frames = [], [], 0, {t.frame for t in traces}
+    for t in traces:
+        limit = per_neutral if t.neutral else per_object
+        searched: list[tuple[float, bool]] = []
+        for conf, ok in t.ranks[:limit]:
+            searched.append((conf, ok))
+            if conf >= stop:
+                break
+        crops += len(searched)
+        best = max(searched, key=lambda c: c[0], default=(0.0, False))
+        if t.present:
+            success.append(best[1] and best[0] > 0)
+        else:
+            false_pos.append(best[0] >= threshold)
+    return {
+        "ADD(S)-0.1d": float(np.mean(success)) if success else float("nan"),
+        "absent >= threshold": float(np.mean(false_pos)) if false_pos else float("nan"),
+        "crops/frame": crops / max(len(frames), 1),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--split", type=Path, required=True)
+    parser.add_argument("--model", default="lmo@production")
+    parser.add_argument("--store", default=None)
+    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--max-rank", type=int, default=6, help="proposal crops searched per object in the trace")
+    parser.add_argument("--per-object", default="2,3,4", help="comma list of proposals_per_object to replay")
+    parser.add_argument("--per-neutral", default="4,6", help="comma list of proposals_per_neutral_object to replay")
+    parser.add_argument("--stop", default="0.6,0.7,0.8,0.9", help="comma list of proposal_stop_confidence to replay")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--estimator", default="{}", help="estimator settings over the checkpoint's, JSON (per-crop search)")
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--traces", type=Path, default=None, help="also write the per-object traces here (JSON)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    overrides = parse_estimator_settings(args.estimator)
+    bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model, "cpu")
+    cfg = EstimatorConfig.model_validate({**overrides, "proposals_per_object": args.max_rank, "proposals_per_neutral_object": args.max_rank})
+    estimator = PoseEstimator(bundle, cfg)
+    traces, totals = trace_split(estimator, args.split, args.max_frames)
+    frames = max(totals["frames"], 1.0)
+    per_crop_ms = (totals["registration_ms"] + totals["proposal_crops_ms"]) / max(totals["crops"], 1.0)
+    base = {"split": str(args.split), "model": args.model, "estimator": overrides, "max_rank": args.max_rank}
+    records = [record("proposal_search", base, "ms_per_crop", per_crop_ms)]
+    print(f"{int(frames)} frames, {int(totals['crops'])} crops searched; per frame: "
+          + ", ".join(f"{k[:-3]} {v / frames:.0f} ms" for k, v in totals.items() if k.endswith("_ms"))
+          + f"; {per_crop_ms:.0f} ms per crop (search + later-rank network share)")
+    threshold = estimator.instance_threshold
+    rows = []
+    grid = itertools.product(
+        [int(v) for v in args.per_object.split(",")], [int(v) for v in args.per_neutral.split(",")], [float(v) for v in args.stop.split(",")]
+    )
+    for per_object, per_neutral, stop in grid:
+        result = replay(traces, min(per_object, args.max_rank), min(per_neutral, args.max_rank), stop, threshold)
+        params = {**base, "per_object": per_object, "per_neutral": per_neutral, "stop": stop}
+        rows.append({"per object": per_object, "per grey-ish": per_neutral, "stop": stop, **result})
+        records.extend(record("proposal_search", params, metric, value) for metric, value in result.items() if np.isfinite(value))
+    print(format_table(rows, fmt="markdown"))
+    if args.json:
+        write_records(args.json, records)
+    if args.traces:
+        args.traces.write_text(json.dumps([dataclasses.asdict(t) for t in traces]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
