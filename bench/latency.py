@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator  # noqa: E402
 from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
+from fcgf6d.frames import ESTIMATE_STAGES  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, ModelStoreError, default_root  # noqa: E402
 from records import record, write_records  # noqa: E402
@@ -43,7 +44,7 @@ from service.imaging import decode_depth, decode_rgb  # noqa: E402
 from service.loader import load_model  # noqa: E402
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "data" / "lmo" / "models"
-STAGES = ("decode", "preprocess", "proposals", "network", "proposal_crops", "registration", "recentre", "fallback", "total")
+STAGES = ("decode", *ESTIMATE_STAGES, "total")
 
 
 RenderedFrame = tuple[bytes, bytes, np.ndarray, list[Detection]]
@@ -123,7 +124,7 @@ def time_once(
         # recentres (its search is in registration).
         "recentre": timings.get("recentre", 0.0),
         # The same for the fallback crops of doubtful poses, when the model falls back.
-        "fallback": timings.get("fallback", 0.0), "total": (end - start) * 1e3,
+        "fallback": timings.get("fallback", 0.0), "refine": timings.get("refine", 0.0), "total": (end - start) * 1e3,
         "scene_points": float(scene.network_points),
     }
 

@@ -29,12 +29,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fcgf6d.detection_free import search_proposals  # noqa: E402
 from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator  # noqa: E402
 from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from fcgf6d.proposals import is_neutral  # noqa: E402
-from fcgf6d.search import ObjectSearch  # noqa: E402
+from fcgf6d.registration import explained_pixels  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
 from records import record, write_records  # noqa: E402
 from training.bop import BopSplit  # noqa: E402
@@ -43,13 +42,15 @@ from training.evaluate import load_bundle_from_store, score_instance  # noqa: E4
 
 @dataclass
 class Trace:
-    """One object asked for in one frame: per searched rank, the crop's (confidence, success)."""
+    """One object asked for in one frame: per searched rank, the crop's (confidence, success),
+    and the depth pixels its pose explains (flat indices; not written with --traces)."""
 
     frame: int
     obj_id: int
     present: bool
     neutral: bool
     ranks: list[tuple[float, bool]]
+    pixels: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
 
 
 def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -> tuple[list[Trace], dict[str, float]]:
@@ -58,6 +59,7 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
     reader = BopSplit(split)
     traces: list[Trace] = []
     totals: dict[str, float] = {"frames": 0.0, "crops": 0.0}
+    tol_mm = estimator.cfg.inlier_voxels * bundle.preprocess.voxel_mm
     for index in range(min(len(reader), max_frames or len(reader))):
         sample = reader[index]
         frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
@@ -66,52 +68,74 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
         network_start = time.perf_counter()
         feats = estimator.scene_features([scene])[0]
         totals["network_ms"] = totals.get("network_ms", 0.0) + (time.perf_counter() - network_start) * 1e3
-        timings = dict.fromkeys(("registration", "refine", "proposal_crops"), 0.0)
-        searches = {
-            oid: ObjectSearch(bundle, estimator.cfg, estimator.confidence_model, entry, estimator._cloud_features, False, timings)
-            for oid, entry in bundle.objects.items()
-        }
-        candidates = search_proposals(bundle, searches, estimator._cloud_features, scene, feats, 1, 1.01, estimator.cfg.seed, timings)
+        objects = [(entry, None) for _, entry in sorted(bundle.objects.items())]
+        regions, timings = estimator.policy.search(scene, feats, objects, 1, 0.0, False)
         totals["total_ms"] = totals.get("total_ms", 0.0) + (time.perf_counter() - start) * 1e3
         for stage in ("preprocess", "proposals"):
             totals[f"{stage}_ms"] = totals.get(f"{stage}_ms", 0.0) + scene.timings_ms.get(stage, 0.0)
         for stage, ms in timings.items():
             totals[f"{stage}_ms"] = totals.get(f"{stage}_ms", 0.0) + ms
         totals["frames"] += 1
-        for oid, by_rank in candidates.items():
+        for oid, searched in regions.items():
             entry = bundle.objects[oid]
             instances = [i for i in sample.instances if i.obj_id == oid and i.visib_fract >= 0.1]
             ranks: list[tuple[float, bool]] = []
-            for rank in range(max(by_rank, default=-1) + 1):
-                pose = by_rank.get(rank)
+            pixels: list[np.ndarray] = []
+            for region in searched:  # the object's proposals, by rank
+                pose = region.best
                 if pose is None:
                     ranks.append((0.0, False))
+                    pixels.append(np.zeros(0, np.int64))
                     continue
+                pixels.append(explained_pixels(
+                    entry.points_mm.cpu().numpy(), entry.normals.cpu().numpy(), pose.R, pose.t, scene.depth_mm, scene.K, tol_mm,
+                ))
                 totals["crops"] += 1
                 ok = any(
                     score_instance(0, 0, inst, entry, pose.R, pose.t, pose.confidence, 0.0, 0.0).success for inst in instances
                 )
                 ranks.append((pose.confidence, ok))
-            traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks))
+            traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks, pixels))
     return traces, totals
 
 
-def replay(traces: list[Trace], per_object: int, per_neutral: int, stop: float, threshold: float) -> dict[str, float]:
-    """The stop rule (per_object, per_neutral, stop) replayed on the traces."""
-    success, false_pos, crops, frames = [], [], 0, {t.frame for t in traces}
+def replay(
+    traces: list[Trace], per_object: int, per_neutral: int, stop: float, threshold: float, overlap: float = 1.0
+) -> dict[str, float]:
+    """The stop rule (per_object, per_neutral, stop) replayed on the traces, then each frame's
+    poses chosen jointly: most confident first, a pose skipped when more than `overlap` of the
+    depth pixels it explains are explained by a pose kept already (1: each object alone)."""
+    success, false_pos, crops = [], [], 0
+    frames: dict[int, list[Trace]] = {}
     for t in traces:
-        limit = per_neutral if t.neutral else per_object
-        searched: list[tuple[float, bool]] = []
-        for conf, ok in t.ranks[:limit]:
-            searched.append((conf, ok))
-            if conf >= stop:
-                break
-        crops += len(searched)
-        best = max(searched, key=lambda c: c[0], default=(0.0, False))
-        if t.present:
-            success.append(best[1] and best[0] > 0)
-        else:
-            false_pos.append(best[0] >= threshold)
+        frames.setdefault(t.frame, []).append(t)
+    for group in frames.values():
+        candidates = []
+        for t in group:
+            limit = per_neutral if t.neutral else per_object
+            searched = 0
+            for rank, (conf, ok) in enumerate(t.ranks[:limit]):
+                searched += 1
+                if conf > 0:
+                    candidates.append((conf, ok, t, t.pixels[rank] if t.pixels else np.zeros(0, np.int64)))
+                if conf >= stop:
+                    break
+            crops += searched
+        kept: dict[int, tuple[float, bool]] = {}
+        claimed: set[int] = set()
+        for conf, ok, t, pix in sorted(candidates, key=lambda c: -c[0]):
+            if t.obj_id in kept:
+                continue
+            if overlap < 1.0 and len(pix) and np.mean([p in claimed for p in pix.tolist()]) > overlap:
+                continue
+            kept[t.obj_id] = (conf, ok)
+            claimed.update(pix.tolist())
+        for t in group:
+            conf, ok = kept.get(t.obj_id, (0.0, False))
+            if t.present:
+                success.append(ok)
+            else:
+                false_pos.append(conf >= threshold)
     return {
         "ADD(S)-0.1d": float(np.mean(success)) if success else float("nan"),
         "absent >= threshold": float(np.mean(false_pos)) if false_pos else float("nan"),
@@ -129,6 +153,7 @@ def main() -> int:
     parser.add_argument("--per-object", default="2,3,4", help="comma list of proposals_per_object to replay")
     parser.add_argument("--per-neutral", default="4,6", help="comma list of proposals_per_neutral_object to replay")
     parser.add_argument("--stop", default="0.6,0.7,0.8,0.9", help="comma list of proposal_stop_confidence to replay")
+    parser.add_argument("--overlap", default="1.0", help="comma list of joint-choice overlap limits to replay (1: off)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--estimator", default="{}", help="estimator settings over the checkpoint's, JSON (per-crop search)")
     parser.add_argument("--json", type=Path, default=None)
@@ -137,7 +162,10 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     overrides = parse_estimator_settings(args.estimator)
     bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model, "cpu")
-    cfg = EstimatorConfig.model_validate({**overrides, "proposals_per_object": args.max_rank, "proposals_per_neutral_object": args.max_rank})
+    # Every proposal searched: no stop (a confidence never reaches 1), max_rank of them per object.
+    cfg = EstimatorConfig.model_validate(
+        {**overrides, "proposals_per_object": args.max_rank, "proposals_per_neutral_object": args.max_rank, "proposal_stop_confidence": 1.0}
+    )
     estimator = PoseEstimator(bundle, cfg)
     traces, totals = trace_split(estimator, args.split, args.max_frames)
     frames = max(totals["frames"], 1.0)
@@ -150,18 +178,19 @@ def main() -> int:
     threshold = estimator.instance_threshold
     rows = []
     grid = itertools.product(
-        [int(v) for v in args.per_object.split(",")], [int(v) for v in args.per_neutral.split(",")], [float(v) for v in args.stop.split(",")]
+        [int(v) for v in args.per_object.split(",")], [int(v) for v in args.per_neutral.split(",")],
+        [float(v) for v in args.stop.split(",")], [float(v) for v in args.overlap.split(",")],
     )
-    for per_object, per_neutral, stop in grid:
-        result = replay(traces, min(per_object, args.max_rank), min(per_neutral, args.max_rank), stop, threshold)
-        params = {**base, "per_object": per_object, "per_neutral": per_neutral, "stop": stop}
-        rows.append({"per object": per_object, "per grey-ish": per_neutral, "stop": stop, **result})
+    for per_object, per_neutral, stop, overlap in grid:
+        result = replay(traces, min(per_object, args.max_rank), min(per_neutral, args.max_rank), stop, threshold, overlap)
+        params = {**base, "per_object": per_object, "per_neutral": per_neutral, "stop": stop, "overlap": overlap}
+        rows.append({"per object": per_object, "per grey-ish": per_neutral, "stop": stop, "overlap": overlap, **result})
         records.extend(record("proposal_search", params, metric, value) for metric, value in result.items() if np.isfinite(value))
     print(format_table(rows, fmt="markdown"))
     if args.json:
         write_records(args.json, records)
     if args.traces:
-        args.traces.write_text(json.dumps([dataclasses.asdict(t) for t in traces]))
+        args.traces.write_text(json.dumps([{k: v for k, v in dataclasses.asdict(t).items() if k != "pixels"} for t in traces]))
     return 0
 
 

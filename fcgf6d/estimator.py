@@ -8,20 +8,16 @@ The types they pass around live in `fcgf6d.frames` (re-exported here).
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
-from fcgf6d.bundle import ModelBundle, ObjectEntry
-from fcgf6d.crops import crops_of, cut_crop, in_box_region
-from fcgf6d.detection_free import choose_instances, search_proposals
+from fcgf6d.bundle import ModelBundle
+from fcgf6d.crops import crops_of, cut_crop
 from fcgf6d.estimator_config import EstimatorConfig
 from fcgf6d.features import compute_features
 from fcgf6d.frames import (
-    Cancelled,
     Detection,
     EstimateResult,
     Frame,
@@ -34,7 +30,7 @@ from fcgf6d.frames import (
 from fcgf6d.geometry import backproject, fill_depth_holes, sample_indices, voxelize
 from fcgf6d.proposals import chroma_histogram, is_neutral, object_proposals, proposal_detections
 from fcgf6d.registration import ConfidenceModel
-from fcgf6d.search import ObjectSearch, more_confident, pose_result
+from fcgf6d.search_policy import SearchPolicy
 
 __all__ = [
     "Detection",
@@ -48,10 +44,6 @@ __all__ = [
     "points_in_boxes",
     "SceneFeatures",
 ]
-
-
-# The stages `solve` times (ms); refine, recentre and fallback only when they run.
-_SOLVE_STAGES = ("registration", "refine", "recentre", "fallback", "proposal_crops")
 
 
 class PoseEstimator:
@@ -76,6 +68,7 @@ class PoseEstimator:
         self.chroma = {
             obj_id: chroma_histogram(entry.colors.cpu().numpy(), self.cfg.proposal.chroma_bins) for obj_id, entry in bundle.objects.items()
         }
+        self.policy = SearchPolicy(bundle, self.cfg, self.confidence_model, self._cloud_features, self.instance_threshold)
         self.proposal_counts = {
             obj_id: self.cfg.proposals_per_neutral_object if is_neutral(entry.colors.cpu().numpy()) else self.cfg.proposals_per_object
             for obj_id, entry in bundle.objects.items()
@@ -119,7 +112,7 @@ class PoseEstimator:
         wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
         proposals = None
         uses_crops = pre.crop_factor is not None and pre.crop_resolution == "full"
-        # Objects without a box are searched around their proposals (fcgf6d.detection_free).
+        # Objects without a box are searched around their proposals (fcgf6d.search_policy).
         boxed = {int(d.object_id) for d in detections}
         unboxed = [i for i in (sorted(wanted) if wanted is not None else sorted(self.bundle.objects)) if i not in boxed]
         if unboxed and uses_crops and self.cfg.proposals:
@@ -211,10 +204,14 @@ class PoseEstimator:
         Args:
             scene: the prepared frame; scene_feats: (M, F) its features on the device.
             objects: ids or names; unknown ones raise KeyError (the caller validates first).
-            detections: boxes restricting the scene points used for their object.
-            max_instances: instances per object, found greedily: after accepting a pose its
-                supporting scene points are removed and the search repeats.
-            min_confidence: poses below it are dropped and stop the instance search.
+            detections: boxes restricting the scene points used for their object; objects
+                without one are searched around their proposals when the scene has them.
+                `fcgf6d.search_policy` says which regions are searched and how poses are chosen.
+            max_instances: instances per object: inside a region found greedily (after a pose
+                its supporting scene points are removed and the search repeats); across regions
+                the most confident, at least half a diameter apart.
+            min_confidence: poses below it are dropped; second and later instances must also
+                reach the calibrated threshold.
             refine: point-to-plane ICP on the full-resolution depth after RANSAC.
             should_stop: checked before each object's search; when it returns True the solve
                 raises `Cancelled` (a caller that gave up frees its thread within one object).
@@ -237,155 +234,30 @@ class PoseEstimator:
         boxes: dict[int, list[tuple[float, float, float, float]]] = {}
         for det in detections:
             boxes.setdefault(int(det.object_id), []).append(det.bbox)
-        searched_free: tuple[list[PoseResult], list[int], dict[str, float]] | None = None
         if scene.proposals is not None:
-            # Unboxed objects go through their proposals, boxed ones through their boxes below.
-            free = [e for e in entries if e.id not in boxes]
-            if free:
-                searched_free = self._solve_proposals(scene, scene_feats, free, max_instances, min_confidence, refine, should_stop)
-            entries = [e for e in entries if e.id in boxes]
-            if not entries:
-                assert searched_free is not None
-                return searched_free
+            unknown = [e.id for e in entries if e.id not in boxes and e.id not in scene.proposals]
+            if unknown:
+                raise ValueError(f"the scene was prepared with proposals for other objects; objects {unknown} have none")
         if not scene.has_whole:
-            uncropped = [e.id for e in entries if not crops_of(scene, e.id, boxes.get(e.id))]
+            searched_in_boxes = [e for e in entries if e.id in boxes or scene.proposals is None]
+            uncropped = [e.id for e in searched_in_boxes if not crops_of(scene, e.id, boxes.get(e.id))]
             if uncropped:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
-
-        def solve_one(entry: ObjectEntry) -> tuple[list[PoseResult], dict[str, float]]:
-            if should_stop is not None and should_stop():
-                raise Cancelled(f"solve stopped before object {entry.id}")
-            own = dict.fromkeys(_SOLVE_STAGES, 0.0)
-            return self._solve_object(scene, scene_feats, entry, boxes.get(entry.id), max_instances, min_confidence, refine, own), own
-
-        workers = min(self.cfg.solve_threads, len(entries))
-        if workers > 1:  # each object's search is independent and seeded alike: same poses either way
-            with ThreadPoolExecutor(workers, thread_name_prefix="pose-solve") as pool:
-                outcomes = list(pool.map(solve_one, entries))
-        else:
-            outcomes = [solve_one(entry) for entry in entries]
-        timings = dict.fromkeys(_SOLVE_STAGES, 0.0)  # summed over objects (threads overlap)
-        poses: list[PoseResult] = []
-        not_found: list[int] = []
-        for entry, (found, own) in zip(entries, outcomes):
-            timings = {stage: timings[stage] + own[stage] for stage in timings}
-            if found:
-                poses.extend(found)
-            else:
-                not_found.append(entry.id)
-        if not refine:
-            timings.pop("refine")
-        # The extra-crop stages exist only where they can run: on checkpoints that cut crops.
-        if not (self.cfg.recentre and scene.crop_source is not None):
-            timings.pop("recentre")
-        if not (self.cfg.fallback and scene.crop_source is not None):
-            timings.pop("fallback")
-        timings.pop("proposal_crops")
-        if searched_free is not None:
-            free_poses, free_missing, free_timings = searched_free
-            poses = sorted([*poses, *free_poses], key=lambda p: (p.object_id, p.instance))
-            not_found = sorted([*not_found, *free_missing])
-            timings = {**free_timings, **{k: v + free_timings.get(k, 0.0) for k, v in timings.items()}}
-        return poses, not_found, timings
-
-    def _solve_proposals(
-        self, scene: PreparedScene, scene_feats: SceneFeatures, entries: list[ObjectEntry], max_instances: int, min_confidence: float,
-        refine: bool, should_stop: Callable[[], bool] | None = None,
-    ) -> tuple[list[PoseResult], list[int], dict[str, float]]:
-        """`solve` for the objects of `entries`, which have no box: each object's proposal crops
-        (`fcgf6d.detection_free`)."""
-        assert scene.proposals is not None
-        unknown = [e.id for e in entries if e.id not in scene.proposals]
-        if unknown:
-            raise ValueError(f"the scene was prepared with proposals for other objects; objects {unknown} have none")
-        timings = dict.fromkeys(("registration", "refine", "proposal_crops"), 0.0)
-        searches = {e.id: ObjectSearch(self.bundle, self.cfg, self.confidence_model, e, self._cloud_features, refine, timings) for e in entries}
-        candidates = search_proposals(
-            self.bundle, searches, self._cloud_features, scene, scene_feats, max_instances, self.cfg.proposal_stop_confidence, self.cfg.seed, timings,
-            should_stop,
+        poses, not_found, timings = self.policy.solve(
+            scene, scene_feats, [(e, boxes.get(e.id)) for e in entries], max_instances, min_confidence, refine, should_stop
         )
-        poses: list[PoseResult] = []
-        not_found: list[int] = []
-        for entry in entries:
-            chosen = choose_instances(entry, list(candidates[entry.id].values()), max_instances, min_confidence, self.instance_threshold)
-            poses.extend(chosen)
-            if not chosen:
-                not_found.append(entry.id)
-        if not refine:
-            timings.pop("refine")
-        return poses, not_found, {"proposals": scene.timings_ms.get("proposals", 0.0), **timings}
-
-    def _search_regions(
-        self, scene: PreparedScene, scene_feats: SceneFeatures, entry: ObjectEntry, boxes: list[tuple[float, float, float, float]] | None
-    ) -> list[tuple[np.ndarray, torch.Tensor, SceneCrop | None]]:
-        """(scene points (C, 3) mm, their features (C, F), the crop or None) to match the object
-        against: the in-box points of its detection crops when the checkpoint uses crops, else the
-        whole scene's points inside its boxes (or all of them)."""
-        crops = [(scene.crops[i], scene_feats.crops[i]) for i in crops_of(scene, entry.id, boxes)]
-        if crops:
-            return [in_box_region(c, f) for c, f in crops]
-        rows = np.arange(len(scene.points_mm)) if not boxes else np.flatnonzero(points_in_boxes(scene.pixels, boxes))
-        whole = scene_feats.whole
-        return [(scene.points_mm[rows], whole[torch.as_tensor(rows, device=whole.device)], None)]
-
-    def _solve_object(
-        self,
-        scene: PreparedScene,
-        scene_feats: SceneFeatures,
-        entry: ObjectEntry,
-        boxes: list[tuple[float, float, float, float]] | None,
-        max_instances: int,
-        min_confidence: float,
-        refine: bool,
-        timings: dict[str, float],
-    ) -> list[PoseResult]:
-        removal_mm = max(2.0 * self.bundle.preprocess.voxel_mm, 0.05 * entry.diameter_mm)
-        accepted: list[np.ndarray] = []  # posed model points of the accepted instances
-        search = ObjectSearch(self.bundle, self.cfg, self.confidence_model, entry, self._cloud_features, refine, timings)
-        obj_points = search.obj_points
-        results: list[PoseResult] = []
-        for region_mm, feats, crop in self._search_regions(scene, scene_feats, entry, boxes):
-            # Region points no accepted pose explains yet (regions of two boxes may overlap).
-            active = np.ones(len(region_mm), bool)
-            for posed in accepted:
-                active &= ~_points_near(region_mm, posed, removal_mm)
-            first_here = len(results)
-            while len(results) < max_instances:
-                scene_idx = np.flatnonzero(active)
-                best = search.best(scene, region_mm, feats, scene_idx)
-                if best is None:
-                    break
-                pose = pose_result(entry, len(results), best)
-                if pose.confidence < min_confidence or (results and pose.confidence < self.instance_threshold):
-                    break
-                results.append(pose)
-                # Remove the scene points the accepted pose explains, then look for another instance.
-                posed = obj_points @ pose.R.T + pose.t
-                accepted.append(posed)
-                active[scene_idx[_points_near(region_mm[scene_idx], posed, removal_mm)]] = False
-            if crop is None or scene.crop_source is None:
-                continue
-            # The crop's first pose again from crops cut elsewhere in the box; later instances of
-            # the region keep the poses found beside the first one.
-            first = results[first_here] if len(results) > first_here else None
-            if first is not None and self.cfg.recentre:
-                first = more_confident(first, search.recentred(scene, crop, first))
-            # Fall back when the pose is probably wrong, or when the crop gave none and the
-            # object may still have an instance here.
-            doubtful = first.confidence < self.instance_threshold if first is not None else len(results) < max_instances
-            if self.cfg.fallback and doubtful:
-                first = more_confident(first, search.fallback(scene, crop, first_here))
-            if first is None:
-                continue
-            if len(results) == first_here:  # only the fallback found a pose here: the loop's rules
-                if first.confidence < min_confidence or (results and first.confidence < self.instance_threshold):
-                    continue
-                results.append(first)
-                accepted.append(obj_points @ first.R.T + first.t)
-            elif first is not results[first_here]:
-                results[first_here] = first
-                accepted[first_here] = obj_points @ first.R.T + first.t
-        return results
+        # The optional stages exist only where they can run.
+        unboxed = scene.proposals is not None and any(e.id not in boxes for e in entries)
+        can_cut = scene.crop_source is not None
+        for stage, runs in (
+            ("refine", refine), ("recentre", self.cfg.recentre and can_cut), ("fallback", self.cfg.fallback and can_cut),
+            ("proposal_crops", unboxed),
+        ):
+            if not runs:
+                timings.pop(stage)
+        if unboxed:
+            timings = {"proposals": scene.timings_ms.get("proposals", 0.0), **timings}
+        return poses, not_found, timings
 
     def estimate(self, frame: Frame, **kwargs) -> EstimateResult:
         """prepare + scene_features + solve for one frame."""
@@ -397,9 +269,3 @@ class PoseEstimator:
         timings = {"preprocess": scene.timings_ms["preprocess"], "network": network_ms, **timings}
         timings["total"] = sum(timings.values())
         return EstimateResult(poses=poses, not_found=not_found, timings_ms=timings)
-
-
-def _points_near(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:
-    """Boolean mask of `points` (N, 3) within `radius` mm of any of `reference` (M, 3)."""
-    dist, _ = cKDTree(reference).query(points, k=1, distance_upper_bound=radius)
-    return np.isfinite(dist)

@@ -10,6 +10,8 @@ import numpy as np
 import torch
 
 __all__ = [
+    "ESTIMATE_STAGES",
+    "SOLVE_STAGES",
     "Cancelled",
     "Detection",
     "EstimateResult",
@@ -20,6 +22,12 @@ __all__ = [
     "SceneFeatures",
     "points_in_boxes",
 ]
+
+# The stages an estimate is timed in (ms), in the order they run; the one list the estimator, the
+# service's metrics and response schema, and the benchmarks use. `solve` times SOLVE_STAGES;
+# proposals, proposal_crops, refine, recentre and fallback appear only where they run.
+SOLVE_STAGES = ("proposal_crops", "registration", "refine", "recentre", "fallback")
+ESTIMATE_STAGES = ("preprocess", "proposals", "network", *SOLVE_STAGES)
 
 
 class Cancelled(Exception):

@@ -1,9 +1,6 @@
-"""One object's pose search: match its features against a region's, register, verify (and refine).
-
-`ObjectSearch` also runs the passes that cut a fresh crop of the same detection box, put it
-through the scene network and search it: re-centred on a found pose (`EstimatorConfig.recentre`)
-and, for doubtful poses, at fallback centres (`EstimatorConfig.fallback`). The estimator
-(`fcgf6d.estimator`) makes one per object and request.
+"""One object's pose search in one region: match its features against the region's, register,
+verify (and refine). `fcgf6d.search_policy` makes one per object and request, and decides which
+regions it searches.
 """
 
 from __future__ import annotations
@@ -15,9 +12,8 @@ import numpy as np
 import torch
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry
-from fcgf6d.crops import cut_crop, fallback_centres, in_box_region
 from fcgf6d.estimator_config import EstimatorConfig
-from fcgf6d.frames import Detection, PoseResult, PreparedScene, SceneCrop
+from fcgf6d.frames import PoseResult, PreparedScene, SceneCrop
 from fcgf6d.geometry import backproject
 from fcgf6d.matching import mutual_nearest
 from fcgf6d.registration import (
@@ -91,48 +87,9 @@ class ObjectSearch:
             self.timings["refine"] += (time.perf_counter() - start) * 1e3
         return max(scored, key=lambda c: c[0])
 
-    def recentred(self, scene: PreparedScene, crop: SceneCrop, pose: PoseResult) -> PoseResult | None:
-        """The pose found again in a crop of the same box centred on `pose`'s posed model (its
-        bounding-box centre, where training centred its crops), or None when there is none."""
-        centre = self._posed_centre(pose)
-        if crop.centre_mm is not None and np.linalg.norm(centre - crop.centre_mm) < self.cfg.recentre_min_shift * self.entry.diameter_mm:
-            return None  # about the crop already searched
-        return self._in_fresh_crop(scene, crop, centre, pose.instance, "recentre")
-
-    def fallback(self, scene: PreparedScene, crop: SceneCrop, instance: int) -> PoseResult | None:
-        """The most confident pose of crops of the same box cut at the fallback centres
-        (`fcgf6d.crops.fallback_centres`), each re-centred on its pose when `recentre` is on."""
-        assert scene.crop_source is not None
-        points_mm, _, pixels = scene.crop_source
-        found: PoseResult | None = None
-        centres = fallback_centres(
-            points_mm, pixels, crop.bbox, scene.K, self.entry.diameter_mm, self.cfg.fallback_ray_quantiles, self.cfg.fallback_depth_bands,
-        )
-        for centre in centres:
-            pose = self._in_fresh_crop(scene, crop, centre, instance, "fallback")
-            if pose is not None and self.cfg.recentre:
-                pose = more_confident(pose, self._in_fresh_crop(scene, crop, self._posed_centre(pose), instance, "fallback"))
-            found = more_confident(found, pose)
-        return found
-
-    def _posed_centre(self, pose: PoseResult) -> np.ndarray:
+    def posed_centre(self, pose: PoseResult) -> np.ndarray:
         """(3,) mm: the centre of the model's bounding box under `pose`, where training centred its crops."""
         return pose.R @ self.box_centre_mm + pose.t
-
-    def _in_fresh_crop(self, scene: PreparedScene, crop: SceneCrop, centre_mm: np.ndarray, instance: int, stage: str) -> PoseResult | None:
-        """The pose in a crop of `crop`'s box cut around centre_mm (3,) from the full-resolution
-        cloud. The cut and the network pass count in `stage`, the search in registration."""
-        assert scene.crop_source is not None
-        rng = np.random.default_rng(self.cfg.seed)  # the same crop for the same centre, whatever ran before
-        start = time.perf_counter()
-        new = cut_crop(*scene.crop_source, None, Detection(crop.object_id, crop.bbox), self.bundle, rng, centre=centre_mm)
-        region = in_box_region(new, self.cloud_features([new])[0]) if new is not None and new.in_box.any() else None
-        self.timings[stage] += (time.perf_counter() - start) * 1e3
-        if region is None:
-            return None
-        region_mm, feats, _ = region
-        found = self.best(scene, region_mm, feats, np.arange(len(region_mm)))
-        return None if found is None else pose_result(self.entry, instance, found)
 
     def _score(self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray, n_pairs: int) -> Best:
         """The candidate (confidence, R, t, evidence, inliers) of the pose (R, t) found by `reg`."""

@@ -17,9 +17,11 @@ from prometheus_client import (
 )
 from prometheus_client import gc_collector, platform_collector, process_collector
 
+from fcgf6d.frames import ESTIMATE_STAGES
+
 __all__ = ["CONTENT_TYPE_LATEST", "STAGES", "ServiceMetrics"]
 
-STAGES = ("decode", "preprocess", "proposals", "network", "proposal_crops", "registration", "refine", "recentre", "fallback")
+STAGES = ("decode", *ESTIMATE_STAGES)  # the stages fcgf6d.frames lists, plus the service's decoding
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 0.75, 1.0, 1.5, 2.5, 5.0, 10.0, 30.0)
 STAGE_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
