@@ -33,7 +33,6 @@ from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator  # noqa: E402
 from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from fcgf6d.proposals import is_neutral  # noqa: E402
-from fcgf6d.registration import explained_pixels  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
 from records import record, write_records  # noqa: E402
 from training.bop import BopSplit  # noqa: E402
@@ -42,15 +41,13 @@ from training.evaluate import load_bundle_from_store, score_instance  # noqa: E4
 
 @dataclass
 class Trace:
-    """One object asked for in one frame: per searched rank, the crop's (confidence, success),
-    and the depth pixels its pose explains (flat indices; not written with --traces)."""
+    """One object asked for in one frame: per searched rank, the crop's (confidence, success)."""
 
     frame: int
     obj_id: int
     present: bool
     neutral: bool
     ranks: list[tuple[float, bool]]
-    pixels: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
 
 
 def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -> tuple[list[Trace], dict[str, float]]:
@@ -59,7 +56,6 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
     reader = BopSplit(split)
     traces: list[Trace] = []
     totals: dict[str, float] = {"frames": 0.0, "crops": 0.0}
-    tol_mm = estimator.cfg.inlier_voxels * bundle.preprocess.voxel_mm
     for index in range(min(len(reader), max_frames or len(reader))):
         sample = reader[index]
         frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
@@ -80,62 +76,36 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
             entry = bundle.objects[oid]
             instances = [i for i in sample.instances if i.obj_id == oid and i.visib_fract >= 0.1]
             ranks: list[tuple[float, bool]] = []
-            pixels: list[np.ndarray] = []
             for region in searched:  # the object's proposals, by rank
                 pose = region.best
                 if pose is None:
                     ranks.append((0.0, False))
-                    pixels.append(np.zeros(0, np.int64))
                     continue
-                pixels.append(explained_pixels(
-                    entry.points_mm.cpu().numpy(), entry.normals.cpu().numpy(), pose.R, pose.t, scene.depth_mm, scene.K, tol_mm,
-                ))
                 totals["crops"] += 1
                 ok = any(
                     score_instance(0, 0, inst, entry, pose.R, pose.t, pose.confidence, 0.0, 0.0).success for inst in instances
                 )
                 ranks.append((pose.confidence, ok))
-            traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks, pixels))
+            traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks))
     return traces, totals
 
 
-def replay(
-    traces: list[Trace], per_object: int, per_neutral: int, stop: float, threshold: float, overlap: float = 1.0
-) -> dict[str, float]:
-    """The stop rule (per_object, per_neutral, stop) replayed on the traces, then each frame's
-    poses chosen jointly: most confident first, a pose skipped when more than `overlap` of the
-    depth pixels it explains are explained by a pose kept already (1: each object alone)."""
-    success, false_pos, crops = [], [], 0
-    frames: dict[int, list[Trace]] = {}
+def replay(traces: list[Trace], per_object: int, per_neutral: int, stop: float, threshold: float) -> dict[str, float]:
+    """The stop rule (per_object, per_neutral, stop) replayed on the traces."""
+    success, false_pos, crops, frames = [], [], 0, {t.frame for t in traces}
     for t in traces:
-        frames.setdefault(t.frame, []).append(t)
-    for group in frames.values():
-        candidates = []
-        for t in group:
-            limit = per_neutral if t.neutral else per_object
-            searched = 0
-            for rank, (conf, ok) in enumerate(t.ranks[:limit]):
-                searched += 1
-                if conf > 0:
-                    candidates.append((conf, ok, t, t.pixels[rank] if t.pixels else np.zeros(0, np.int64)))
-                if conf >= stop:
-                    break
-            crops += searched
-        kept: dict[int, tuple[float, bool]] = {}
-        claimed: set[int] = set()
-        for conf, ok, t, pix in sorted(candidates, key=lambda c: -c[0]):
-            if t.obj_id in kept:
-                continue
-            if overlap < 1.0 and len(pix) and np.mean([p in claimed for p in pix.tolist()]) > overlap:
-                continue
-            kept[t.obj_id] = (conf, ok)
-            claimed.update(pix.tolist())
-        for t in group:
-            conf, ok = kept.get(t.obj_id, (0.0, False))
-            if t.present:
-                success.append(ok)
-            else:
-                false_pos.append(conf >= threshold)
+        limit = per_neutral if t.neutral else per_object
+        searched: list[tuple[float, bool]] = []
+        for conf, ok in t.ranks[:limit]:
+            searched.append((conf, ok))
+            if conf >= stop:
+                break
+        crops += len(searched)
+        best = max(searched, key=lambda c: c[0], default=(0.0, False))
+        if t.present:
+            success.append(best[1] and best[0] > 0)
+        else:
+            false_pos.append(best[0] >= threshold)
     return {
         "ADD(S)-0.1d": float(np.mean(success)) if success else float("nan"),
         "absent >= threshold": float(np.mean(false_pos)) if false_pos else float("nan"),
@@ -153,7 +123,6 @@ def main() -> int:
     parser.add_argument("--per-object", default="2,3,4", help="comma list of proposals_per_object to replay")
     parser.add_argument("--per-neutral", default="4,6", help="comma list of proposals_per_neutral_object to replay")
     parser.add_argument("--stop", default="0.6,0.7,0.8,0.9", help="comma list of proposal_stop_confidence to replay")
-    parser.add_argument("--overlap", default="1.0", help="comma list of joint-choice overlap limits to replay (1: off)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--estimator", default="{}", help="estimator settings over the checkpoint's, JSON (per-crop search)")
     parser.add_argument("--json", type=Path, default=None)
@@ -178,19 +147,18 @@ def main() -> int:
     threshold = estimator.instance_threshold
     rows = []
     grid = itertools.product(
-        [int(v) for v in args.per_object.split(",")], [int(v) for v in args.per_neutral.split(",")],
-        [float(v) for v in args.stop.split(",")], [float(v) for v in args.overlap.split(",")],
+        [int(v) for v in args.per_object.split(",")], [int(v) for v in args.per_neutral.split(",")], [float(v) for v in args.stop.split(",")]
     )
-    for per_object, per_neutral, stop, overlap in grid:
-        result = replay(traces, min(per_object, args.max_rank), min(per_neutral, args.max_rank), stop, threshold, overlap)
-        params = {**base, "per_object": per_object, "per_neutral": per_neutral, "stop": stop, "overlap": overlap}
-        rows.append({"per object": per_object, "per grey-ish": per_neutral, "stop": stop, "overlap": overlap, **result})
+    for per_object, per_neutral, stop in grid:
+        result = replay(traces, min(per_object, args.max_rank), min(per_neutral, args.max_rank), stop, threshold)
+        params = {**base, "per_object": per_object, "per_neutral": per_neutral, "stop": stop}
+        rows.append({"per object": per_object, "per grey-ish": per_neutral, "stop": stop, **result})
         records.extend(record("proposal_search", params, metric, value) for metric, value in result.items() if np.isfinite(value))
     print(format_table(rows, fmt="markdown"))
     if args.json:
         write_records(args.json, records)
     if args.traces:
-        args.traces.write_text(json.dumps([{k: v for k, v in dataclasses.asdict(t).items() if k != "pixels"} for t in traces]))
+        args.traces.write_text(json.dumps([dataclasses.asdict(t) for t in traces]))
     return 0
 
 

@@ -37,7 +37,6 @@ __all__ = [
     "Observation",
     "PoseEvidence",
     "confidence_features",
-    "explained_pixels",
     "features_from_evidence",
     "point_spacing_mm",
     "pose_evidence",
@@ -116,27 +115,6 @@ def visible_surface_agreement(
     agree = np.abs(z - measured) <= tol_mm
     violation = z < measured - tol_mm
     return float(agree.mean()), float(violation.mean()), len(z)
-
-
-def explained_pixels(
-    points_mm: np.ndarray,
-    normals: np.ndarray | None,
-    R: np.ndarray,
-    t: np.ndarray,
-    depth_mm: np.ndarray,
-    K: np.ndarray,
-    tol_mm: float,
-    spacing_mm: float | None = None,
-) -> np.ndarray:
-    """(P,) int64 flat indices (row * W + col) of the depth pixels the posed model explains: its
-    visible points (as `visible_surface_agreement`, whose arguments these are) whose measured
-    depth is within ``tol_mm`` of the model's; unique, sorted."""
-    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
-    if visible is None:
-        return np.zeros(0, np.int64)
-    _, row, col, z, measured = visible
-    agree = np.abs(z - measured) <= tol_mm
-    return np.unique(row[agree] * np.asarray(depth_mm).shape[1] + col[agree])
 
 
 def _visible_projection(
