@@ -130,6 +130,7 @@ def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_
             "rps": len(lat) / wall, "p50_ms": statistics.median(lat) * 1e3 if lat else float("nan"),
             "p95_ms": pct(0.95), "p99_ms": pct(0.99),
             "p50_503_ms": statistics.median(rejected) * 1e3 if rejected else float("nan"),
+            "p99_503_ms": sorted(rejected)[min(len(rejected) - 1, int(0.99 * len(rejected)))] * 1e3 if rejected else float("nan"),
             "max_503_ms": max(rejected) * 1e3 if rejected else float("nan"), "statuses": statuses}
 
 
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
             params = {"model": f"{model['name']}@{model['version']}", "device": model["device"], "clients": clients,
                       "seconds": args.seconds, "objects": args.objects or len(objects), "size": args.size,
                       "honour_retry_after": args.honour_retry_after}
-            for metric in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "p50_503_ms", "max_503_ms", "peak_rss_mb"):
+            for metric in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "p50_503_ms", "p99_503_ms", "max_503_ms", "peak_rss_mb"):
                 if math.isfinite(row[metric]):  # no peak RSS for a --url server without --pid
                     records.append(record("load", params, metric, row[metric]))
             print(f"{clients} clients: {row['rps']:.2f} req/s, statuses {statuses}", file=sys.stderr)

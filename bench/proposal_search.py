@@ -5,7 +5,8 @@ detector asks (`max_instances` 1). Every object's first `--max-rank` proposal cr
 (no early stop), and each crop's pose is scored against the frame's instances of that object
 (ADD(S) < 0.1 d of the nearest) and kept with its confidence. Because a crop's pose does not
 depend on which other crops were searched, any stop rule can then be replayed exactly: for each
-(proposals per object, per grey-ish object, stop confidence) the table gives the share of present
+(proposals per object, per grey-ish object, stop confidence, least colour score of a later rank)
+the table gives the share of present
 objects answered within 0.1 d, the absent objects answered at or above the calibrated threshold,
 and the crops searched per frame (the cost: one search plus, after rank 0, one crop's share of a
 batched network pass).
@@ -48,6 +49,7 @@ class Trace:
     present: bool
     neutral: bool
     ranks: list[tuple[float, bool]]
+    scores: list[float] = dataclasses.field(default_factory=list)  # each rank's proposal score
 
 
 def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -> tuple[list[Trace], dict[str, float]]:
@@ -86,17 +88,20 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
                     score_instance(0, 0, inst, entry, pose.R, pose.t, pose.confidence, 0.0, 0.0).success for inst in instances
                 )
                 ranks.append((pose.confidence, ok))
-            traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks))
+            scores = [float(p.score) for p in (scene.proposals or {}).get(oid, [])][: len(ranks)]
+            traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks, scores))
     return traces, totals
 
 
-def replay(traces: list[Trace], per_object: int, per_neutral: int, stop: float, threshold: float) -> dict[str, float]:
-    """The stop rule (per_object, per_neutral, stop) replayed on the traces."""
+def replay(traces: list[Trace], per_object: int, per_neutral: int, stop: float, min_score: float, threshold: float) -> dict[str, float]:
+    """The stop rule (per_object, per_neutral, stop, min_score) replayed on the traces."""
     success, false_pos, crops, frames = [], [], 0, {t.frame for t in traces}
     for t in traces:
         limit = per_neutral if t.neutral else per_object
         searched: list[tuple[float, bool]] = []
-        for conf, ok in t.ranks[:limit]:
+        for rank, (conf, ok) in enumerate(t.ranks[:limit]):
+            if rank > 0 and t.scores[rank] < min_score:
+                break
             searched.append((conf, ok))
             if conf >= stop:
                 break
@@ -123,6 +128,7 @@ def main() -> int:
     parser.add_argument("--per-object", default="2,3,4", help="comma list of proposals_per_object to replay")
     parser.add_argument("--per-neutral", default="4,6", help="comma list of proposals_per_neutral_object to replay")
     parser.add_argument("--stop", default="0.6,0.7,0.8,0.9", help="comma list of proposal_stop_confidence to replay")
+    parser.add_argument("--min-score", default="-1e9,-50,0", help="comma list of proposal_min_score to replay (-1e9: every rank)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--estimator", default="{}", help="estimator settings over the checkpoint's, JSON (per-crop search)")
     parser.add_argument("--json", type=Path, default=None)
@@ -147,12 +153,13 @@ def main() -> int:
     threshold = estimator.instance_threshold
     rows = []
     grid = itertools.product(
-        [int(v) for v in args.per_object.split(",")], [int(v) for v in args.per_neutral.split(",")], [float(v) for v in args.stop.split(",")]
+        [int(v) for v in args.per_object.split(",")], [int(v) for v in args.per_neutral.split(",")],
+        [float(v) for v in args.stop.split(",")], [float(v) for v in args.min_score.split(",")],
     )
-    for per_object, per_neutral, stop in grid:
-        result = replay(traces, min(per_object, args.max_rank), min(per_neutral, args.max_rank), stop, threshold)
-        params = {**base, "per_object": per_object, "per_neutral": per_neutral, "stop": stop}
-        rows.append({"per object": per_object, "per grey-ish": per_neutral, "stop": stop, **result})
+    for per_object, per_neutral, stop, min_score in grid:
+        result = replay(traces, min(per_object, args.max_rank), min(per_neutral, args.max_rank), stop, min_score, threshold)
+        params = {**base, "per_object": per_object, "per_neutral": per_neutral, "stop": stop, "min_score": min_score}
+        rows.append({"per object": per_object, "per grey-ish": per_neutral, "stop": stop, "min score": min_score, **result})
         records.extend(record("proposal_search", params, metric, value) for metric, value in result.items() if np.isfinite(value))
     print(format_table(rows, fmt="markdown"))
     if args.json:

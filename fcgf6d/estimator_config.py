@@ -15,7 +15,7 @@ __all__ = ["EstimatorConfig", "parse_estimator_settings"]
 class EstimatorConfig(BaseModel):
     """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint.
 
-    The defaults are production's (`lmo@13`); a checkpoint's manifest (`estimator`) narrows them
+    The defaults are production's (`lmo@14`); a checkpoint's manifest (`estimator`) narrows them
     for that model, and the service's settings (`POSE_ESTIMATOR__*`) win over both. Until lmo@13
     the defaults were the paper's (10,000 uniform iterations, mutual matches, one hypothesis, no
     fallback): versions whose manifests left such a field unset now run with these (lmo@1-9 fall
@@ -25,7 +25,9 @@ class EstimatorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     registration_backend: str = Field("torch", pattern="^(torch|open3d)$")
-    ransac_iterations: int = Field(3_000, ge=10)
+    # Most searches stop earlier (RANSAC's adaptive bound); on both tune splits 1,500 gave the same
+    # ADD(S)-0.1d as 3,000 with boxes and without (lmo@14, docs/detection_free.md).
+    ransac_iterations: int = Field(1_500, ge=10)
     inlier_voxels: float = Field(2.0, gt=0, description="RANSAC inlier distance in voxels")
     matching_budget_mb: float = Field(64.0, gt=0)
     # 1 = mutual nearest neighbours (the paper); k > 1 keeps each object point's k nearest scene
@@ -70,9 +72,15 @@ class EstimatorConfig(BaseModel):
     proposals: bool = True
     proposals_per_object: int = Field(3, ge=1, le=16)
     # Colour cannot rank a grey-ish object's candidates (`fcgf6d.proposals.is_neutral`): it gets
-    # this many (tune split, lmo@13: glue 0.60 -> 0.90 ADD(S)-0.1d at 6 instead of 3).
-    proposals_per_neutral_object: int = Field(6, ge=1, le=16)
-    proposal_stop_confidence: float = Field(0.8, ge=0, le=1)
+    # more (tune split, lmo@13: glue 0.60 -> 0.90 ADD(S)-0.1d at 6 instead of 3; lmo@14: 4 of them
+    # score as 6 do once later ranks need colour evidence, below).
+    proposals_per_neutral_object: int = Field(4, ge=1, le=16)
+    proposal_stop_confidence: float = Field(0.85, ge=0, le=1)
+    # A later-ranked proposal is searched only when its colour evidence (the sum of clipped
+    # log-ratios, `fcgf6d.proposals`) is at least this; the first-ranked one always. Objects not in
+    # view stop early: on the second tune split (seed 3001) -50 cut the crops per frame from 20.7
+    # to 16.9 at the same ADD(S)-0.1d (docs/detection_free.md).
+    proposal_min_score: float = -50.0
     proposal: ProposalConfig = ProposalConfig()
     seed: int = 0
 

@@ -7,7 +7,8 @@ with the frame. A region's plan may ask for more crops, and each later round cut
 plans asked for and puts them through the scene network in ONE batched pass:
 
 - a proposal object whose best pose scores below `proposal_stop_confidence` (or that wants more
-  instances) asks for the crop of its next-ranked proposal ("proposal_crops");
+  instances) asks for the crop of its next-ranked proposal ("proposal_crops"), while that one's
+  colour evidence reaches `proposal_min_score`;
 - with `recentre`, a box region's pose asks for a crop of the box centred on the posed model
   ("recentre"); a doubtful pose (below the calibrated threshold, or none) asks, with `fallback`,
   for crops of the box at the fallback centres, each re-centred on its pose with `recentre`
@@ -211,8 +212,8 @@ class SearchPolicy:
         regions = request.regions[entry.id]
         for proposal in proposals[1:]:
             settled = any(r.best is not None and r.best.confidence >= self.cfg.proposal_stop_confidence for r in regions)
-            if request.max_instances == 1 and settled:
-                return
+            if (request.max_instances == 1 and settled) or proposal.score < self.cfg.proposal_min_score:
+                return  # proposals come best-scored first: the rest have less colour evidence still
             region = Region(entry, proposal.bbox, None)
             regions.append(region)
             (pose,) = yield [_CropRequest(entry, proposal.bbox, proposal.centre_mm, "proposal_crops")]

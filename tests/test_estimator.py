@@ -350,3 +350,69 @@ def test_a_doubtful_crop_falls_back_to_crops_at_other_centres(scene) -> None:
     # The same pose (the oracle's clutter features are fresh draws on each call).
     np.testing.assert_allclose(kept.R, confident.R, atol=1e-9)
     np.testing.assert_allclose(kept.t, confident.t, atol=1e-6)
+
+
+def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
+    """The crops a round asks for (a doubtful box's fallback crops, an unsettled unboxed object's
+    next proposal) go through the scene network together, in one batched pass per round."""
+    frame, catalogue, twice = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(8))
+    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
+    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    other = next(i.obj_id for i in sorted(frame.instances, key=lambda i: -i.visib_fract) if i.obj_id != twice)
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    # Never settled (no confidence reaches 1): the unboxed object asks for its second proposal.
+    # Mutual matching of random features gives the box no pose or a doubtful one: it falls back.
+    cfg = EstimatorConfig(
+        ransac_iterations=3000, matching_top_k=1, hypotheses=1, sampling="uniform",
+        proposals_per_object=2, proposals_per_neutral_object=2, proposal_stop_confidence=1.0,
+    )
+    estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
+    prepared = estimator.prepare(rgbd, [det], objects=[twice, other])
+    assert len(prepared.proposals[other]) == 2
+    noise = np.random.default_rng(9).normal(size=(len(prepared.crops[0].points_mm), FEATURE_DIM))
+    feats = SceneFeatures(
+        whole=torch.zeros((0, FEATURE_DIM)),
+        crops=[torch.from_numpy((noise / np.sqrt(FEATURE_DIM)).astype(np.float32)), oracle(prepared.crops[1])],
+    )
+    passes: list[list[int]] = []
+    network = estimator._cloud_features
+
+    def counted(clouds):
+        passes.append([c.object_id for c in clouds])
+        return network(clouds)
+
+    estimator.policy.cloud_features = counted
+    _, _, timings = estimator.solve(prepared, feats, objects=[twice, other], detections=[det])
+    fallback_crops = len(cfg.fallback_ray_quantiles) + len(cfg.fallback_depth_bands)
+    assert len(passes) == 1, passes  # fallback and the next proposal, in one pass
+    assert sorted(passes[0]) == sorted([twice] * fallback_crops + [other]), passes
+    assert timings["fallback"] > 0.0 and timings["proposal_crops"] > 0.0
+
+
+def test_later_proposals_need_colour_evidence(scene) -> None:
+    """A later-ranked proposal whose colour score is below `proposal_min_score` is not searched:
+    the unsettled object stops at its first crop, and no extra crop goes through the network."""
+    frame, catalogue, twice = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(10))
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    asked = sorted({i.obj_id for i in frame.instances})
+    passes: dict[float, int] = {}
+    for min_score in (-1e9, 1e9):
+        cfg = EstimatorConfig(
+            ransac_iterations=1000, proposals_per_object=2, proposals_per_neutral_object=2, proposal_stop_confidence=1.0,
+            proposal_min_score=min_score,
+        )
+        estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
+        prepared = estimator.prepare(rgbd, [], objects=asked)
+        feats = estimator.scene_features([prepared])[0]
+        network = estimator._cloud_features
+        calls: list[int] = []
+        estimator.policy.cloud_features = lambda clouds, calls=calls, network=network: calls.append(len(clouds)) or network(clouds)
+        regions, _ = estimator.policy.search(prepared, feats, [(bundle.objects[i], None) for i in asked], 1, 0.0, False)
+        passes[min_score] = sum(calls)
+        searched = {oid: len(r) for oid, r in regions.items()}
+        if min_score > 0:
+            assert all(n == 1 for n in searched.values()), searched
+    with_second = sum(1 for oid in asked if len(prepared.proposals[oid]) > 1)
+    assert passes[-1e9] == with_second > 0 and passes[1e9] == 0, passes
