@@ -142,6 +142,7 @@ class Engine:
                 f"the server is busy ({self._admitted} requests in progress, limit {self.settings.queue_size}); "
                 "retry after the Retry-After delay",
                 self.retry_after_s(),
+                body_unread=True,
             )
 
     @contextlib.contextmanager
@@ -154,6 +155,7 @@ class Engine:
                 f"the server is receiving {self._uploading} request bodies (limit {self.settings.max_uploads}); "
                 "retry after the Retry-After delay",
                 self.retry_after_s(),
+                body_unread=True,
             )
         self._uploading += 1
         try:

@@ -43,6 +43,14 @@ def not_ready(message: str, retry_after_s: int = 5) -> ApiError:
     return ApiError(503, "not_ready", message, {"Retry-After": str(retry_after_s)})
 
 
-def overloaded(message: str, retry_after_s: int = 1, code: str = "overloaded") -> ApiError:
-    """503 when the admission bound is reached or a request ran past its deadline."""
-    return ApiError(503, code, message, {"Retry-After": str(retry_after_s)})
+def overloaded(message: str, retry_after_s: int = 1, code: str = "overloaded", body_unread: bool = False) -> ApiError:
+    """503 when the admission bound is reached or a request ran past its deadline.
+
+    body_unread: refused before the request body was read; the answer closes the connection, so
+    that the server does not receive (and throw away) a body it will not use: under a storm of
+    refused uploads that draining was most of the event loop's work.
+    """
+    headers = {"Retry-After": str(retry_after_s)}
+    if body_unread:
+        headers["Connection"] = "close"
+    return ApiError(503, code, message, headers)

@@ -203,6 +203,8 @@ def test_overloaded_queue_answers_503(live_server, model_store_root, rendered_fr
             if response.status_code == 503:
                 assert response.json()["error"]["code"] == "overloaded"
                 retry_after.append(response.headers["retry-after"])
+                # Refused before its body was read: the connection closes instead of draining it.
+                assert response.headers["connection"] == "close", response.headers
 
         threads = [threading.Thread(target=send) for _ in range(6)]
         for t in threads:
