@@ -21,9 +21,6 @@ def serve(settings: Settings) -> None:
     from service.logging import configure_logging
 
     configure_logging(settings.log_level, settings.log_format)
-    import os as _os
-    if _os.environ.get("EXP_SWITCH"):
-        sys.setswitchinterval(float(_os.environ["EXP_SWITCH"]))
     from service.server import uvicorn_config
 
     app = create_app(settings)

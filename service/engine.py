@@ -90,13 +90,8 @@ class Engine:
         self._queue: asyncio.Queue[_Job] | None = None
         self._worker: asyncio.Task[None] | None = None
         self._solving: set[asyncio.Task[None]] = set()
-        import os as _os, threading as _th
-        _nice = int(_os.environ.get("EXP_NICE", "0"))
-        def _init() -> None:
-            if _nice:
-                _os.setpriority(_os.PRIO_PROCESS, _th.get_native_id(), _nice)
-        self.cpu_pool = ThreadPoolExecutor(settings.solve_workers, thread_name_prefix="pose-cpu", initializer=_init)
-        self.device_pool = ThreadPoolExecutor(1, thread_name_prefix="pose-device", initializer=_init)
+        self.cpu_pool = ThreadPoolExecutor(settings.solve_workers, thread_name_prefix="pose-cpu")
+        self.device_pool = ThreadPoolExecutor(1, thread_name_prefix="pose-device")
         self.not_ready_reason = "the model is loading"
 
     # ------------------------------------------------------------------ model

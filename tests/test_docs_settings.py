@@ -43,7 +43,7 @@ def _documented(default: object, cell: str) -> bool:
 
 def test_every_setting_has_a_row_with_its_flag_and_variable() -> None:
     rows = _rows()
-    for name, field in Settings.model_fields.items():
+    for name in Settings.model_fields:
         if name == "estimator":
             assert "POSE_ESTIMATOR__..." in DOC.read_text()
             continue
