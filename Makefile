@@ -24,6 +24,7 @@ install: .venv/.installed
 # ruff lint and mypy, configured in pyproject.toml; .ci/run runs this before `make test`.
 lint: .venv/.installed
 	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 	$(PY) -m mypy
 
 # Every tier: unit, model, server, deploy (and slow).

@@ -59,8 +59,9 @@ def evaluate_fpfh(bundle, split: str, prior: str, max_frames: int | None, min_vi
             start = time.perf_counter()
             R, t, fitness = fpfh_pose(entry.points_mm.cpu().numpy(), points, bundle.preprocess.voxel_mm)
             ms = (time.perf_counter() - start) * 1e3
-            records.append(score_instance(sample.scene_id, sample.im_id, inst, entry, R, t, fitness, float("nan"), ms,
-                                          unseen_share=float("nan")))  # FPFH's matches are not scored
+            records.append(
+                score_instance(sample.scene_id, sample.im_id, inst, entry, R, t, fitness, float("nan"), ms, unseen_share=float("nan"))
+            )  # FPFH's matches are not scored
     return summarise(bundle, records)
 
 
@@ -73,8 +74,9 @@ def main() -> int:
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--skip-baseline", action="store_true")
-    parser.add_argument("--estimator", default=None,
-                        help='estimator settings over the checkpoint\'s tuned ones, JSON, e.g. \'{"hypotheses": 1}\'')
+    parser.add_argument(
+        "--estimator", default=None, help="estimator settings over the checkpoint's tuned ones, JSON, e.g. '{\"hypotheses\": 1}'"
+    )
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     try:
@@ -87,8 +89,13 @@ def main() -> int:
     cfg = EstimatorConfig(**overrides) if overrides else None
     records = []
     for prior in args.prior:
-        params = {"model": f"{bundle.name}@{bundle.version}", "split": Path(args.split).name, "prior": prior,
-                  "threads": args.threads, "estimator": PoseEstimator(bundle, cfg).cfg.model_dump(mode="json")}
+        params = {
+            "model": f"{bundle.name}@{bundle.version}",
+            "split": Path(args.split).name,
+            "prior": prior,
+            "threads": args.threads,
+            "estimator": PoseEstimator(bundle, cfg).cfg.model_dump(mode="json"),
+        }
         reports = {"fcgf6d": evaluate_bundle(bundle, args.split, cfg, prior=prior, max_frames=args.max_frames)}
         if not args.skip_baseline:
             reports["fpfh_ransac_icp"] = evaluate_fpfh(bundle, args.split, prior, args.max_frames)

@@ -30,8 +30,9 @@ _PROBE = (
 
 def time_import(name: str) -> tuple[float, bool]:
     """(seconds to import `name` in a fresh interpreter, whether open3d was loaded by it)."""
-    run = subprocess.run([sys.executable, "-c", _PROBE.format(name=name)], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300, check=True)
+    run = subprocess.run(
+        [sys.executable, "-c", _PROBE.format(name=name)], cwd=ROOT, capture_output=True, text=True, timeout=300, check=True
+    )
     out = json.loads(run.stdout.strip().splitlines()[-1])
     return float(out["s"]), bool(out["open3d"])
 

@@ -50,9 +50,7 @@ STAGES = ("decode", *ESTIMATE_STAGES, "total")
 RenderedFrame = tuple[bytes, bytes, np.ndarray, list[Detection]]
 
 
-def render_frames(
-    models_dir: Path, count: int, seed: int, size: tuple[int, int], scene_objects: int | None = None
-) -> list[RenderedFrame]:
+def render_frames(models_dir: Path, count: int, seed: int, size: tuple[int, int], scene_objects: int | None = None) -> list[RenderedFrame]:
     """`count` rendered frames as (rgb PNG, depth PNG, K (3, 3), ground-truth visible boxes of the
     instances with visib_fract >= 0.1), as a client with a detector would send them.
     scene_objects: objects placed per frame (None: the renderer's default range)."""
@@ -84,8 +82,13 @@ def random_weights_store(arch: str, models_dir: Path, root: Path) -> str:
     torch.manual_seed(0)
     scene_net, object_net = build_unet(network).eval(), build_unet(network).eval()
     objects = build_object_cache(object_net, load_catalogue(models_dir, names=LMO_NAMES), preprocess)
-    manifest = {"checkpoint_format": FORMAT_VERSION, "config": {"random_weights": arch}, "metrics": {},
-                "network": network.model_dump(mode="json"), "preprocess": preprocess.model_dump(mode="json")}
+    manifest = {
+        "checkpoint_format": FORMAT_VERSION,
+        "config": {"random_weights": arch},
+        "metrics": {},
+        "network": network.model_dump(mode="json"),
+        "preprocess": preprocess.model_dump(mode="json"),
+    }
     version = ModelStore(root).publish("bench", bundle_files(scene_net, object_net, objects), manifest)
     return f"bench@{version}"
 
@@ -115,8 +118,10 @@ def time_once(
     end = time.perf_counter()
     return {
         # Without detections `prepare` also ranks the proposals (reported on their own).
-        "decode": (decoded - start) * 1e3, "proposals": scene.timings_ms.get("proposals", 0.0),
-        "preprocess": (prepared - decoded) * 1e3 - scene.timings_ms.get("proposals", 0.0), "network": (networked - prepared) * 1e3,
+        "decode": (decoded - start) * 1e3,
+        "proposals": scene.timings_ms.get("proposals", 0.0),
+        "preprocess": (prepared - decoded) * 1e3 - scene.timings_ms.get("proposals", 0.0),
+        "network": (networked - prepared) * 1e3,
         # Without detections: the later-ranked proposal crops' cut and network pass.
         "proposal_crops": timings.get("proposal_crops", 0.0),
         "registration": timings.get("registration", (end - networked) * 1e3),
@@ -124,7 +129,9 @@ def time_once(
         # recentres (its search is in registration).
         "recentre": timings.get("recentre", 0.0),
         # The same for the fallback crops of doubtful poses, when the model falls back.
-        "fallback": timings.get("fallback", 0.0), "refine": timings.get("refine", 0.0), "total": (end - start) * 1e3,
+        "fallback": timings.get("fallback", 0.0),
+        "refine": timings.get("refine", 0.0),
+        "total": (end - start) * 1e3,
         "scene_points": float(scene.network_points),
     }
 
@@ -140,19 +147,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scene-points", default="20000,50000", help="comma list of V_S")
     parser.add_argument("--frames", type=int, default=2)
     parser.add_argument("--size", default="640x480")
-    parser.add_argument("--scene-objects", type=int, default=None,
-                        help="objects placed in each rendered frame (default: the renderer's 3-8; 8 gives --prior gt 8 boxes to send)")
+    parser.add_argument(
+        "--scene-objects",
+        type=int,
+        default=None,
+        help="objects placed in each rendered frame (default: the renderer's 3-8; 8 gives --prior gt 8 boxes to send)",
+    )
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per frame (after one warm-up)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--ransac-iterations", type=int, default=None)
     parser.add_argument("--hypotheses", type=int, default=None, help="verified RANSAC poses (default: the checkpoint's)")
     parser.add_argument("--solve-threads", type=int, default=None, help="objects solved at once (default: the estimator's)")
     parser.add_argument("--prior", choices=["none", "gt"], default="none", help="gt: send the ground-truth boxes")
-    parser.add_argument("--whole-scene", choices=["auto", "always"], default="auto",
-                        help="auto: as the service, only the crops go through the network when every object asked for "
-                        "has one; always: the whole-scene sample too (the behaviour before crops-only passes)")
-    parser.add_argument("--estimator", default=None, metavar="JSON",
-                        help='estimator settings over the checkpoint\'s, e.g. \'{"recentre": false}\' (the flags above win)')
+    parser.add_argument(
+        "--whole-scene",
+        choices=["auto", "always"],
+        default="auto",
+        help="auto: as the service, only the crops go through the network when every object asked for "
+        "has one; always: the whole-scene sample too (the behaviour before crops-only passes)",
+    )
+    parser.add_argument(
+        "--estimator",
+        default=None,
+        metavar="JSON",
+        help="estimator settings over the checkpoint's, e.g. '{\"recentre\": false}' (the flags above win)",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     try:
@@ -195,11 +214,26 @@ def main(argv: list[str] | None = None) -> int:
                         time_once(estimator, frame, objects, detections, skip)  # warm-up (kernel maps, allocator)
                         runs += [time_once(estimator, frame, objects, detections, skip) for _ in range(args.repeats)]
                     objects = list(range(min(searched)))
-                    row = {"device": device, "prior": args.prior, "whole": args.whole_scene, "objects": len(objects), "V_S": n_points,
-                           "points_seen": int(statistics.median(r["scene_points"] for r in runs))}
-                    params = {"model": f"{loaded.name}@{loaded.version}", "device": device, "prior": args.prior, "objects": len(objects),
-                              "whole_scene": args.whole_scene, "scene_points": n_points, "size": args.size, "threads": torch.get_num_threads(),
-                              "solve_threads": estimator.cfg.solve_threads, "estimator": settings}
+                    row = {
+                        "device": device,
+                        "prior": args.prior,
+                        "whole": args.whole_scene,
+                        "objects": len(objects),
+                        "V_S": n_points,
+                        "points_seen": int(statistics.median(r["scene_points"] for r in runs)),
+                    }
+                    params = {
+                        "model": f"{loaded.name}@{loaded.version}",
+                        "device": device,
+                        "prior": args.prior,
+                        "objects": len(objects),
+                        "whole_scene": args.whole_scene,
+                        "scene_points": n_points,
+                        "size": args.size,
+                        "threads": torch.get_num_threads(),
+                        "solve_threads": estimator.cfg.solve_threads,
+                        "estimator": settings,
+                    }
                     for stage in STAGES:
                         values = sorted(r[stage] for r in runs)
                         row[f"{stage}_ms"] = statistics.median(values)

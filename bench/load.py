@@ -51,8 +51,11 @@ def _frame_parts(size: tuple[int, int]) -> dict:
         frame = synthetic_frame(*size)
         rgb = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
         depth, K = cv2.imencode(".png", frame.depth)[1].tobytes(), frame.K
-    parts = {"rgb": ("rgb.png", rgb, "image/png"), "depth": ("depth.png", depth, "image/png"),
-             "intrinsics": (None, json.dumps({"K": np.asarray(K).tolist()}).encode(), "application/json")}
+    parts = {
+        "rgb": ("rgb.png", rgb, "image/png"),
+        "depth": ("depth.png", depth, "image/png"),
+        "intrinsics": (None, json.dumps({"K": np.asarray(K).tolist()}).encode(), "application/json"),
+    }
     return parts
 
 
@@ -126,12 +129,20 @@ def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_
     def pct(q: float) -> float:
         return lat[min(len(lat) - 1, int(q * len(lat)))] * 1e3 if lat else float("nan")
 
-    return {"clients": clients, "requests": sum(statuses.values()), "ok": len(lat), "errors": sum(statuses.values()) - len(lat),
-            "rps": len(lat) / wall, "p50_ms": statistics.median(lat) * 1e3 if lat else float("nan"),
-            "p95_ms": pct(0.95), "p99_ms": pct(0.99),
-            "p50_503_ms": statistics.median(rejected) * 1e3 if rejected else float("nan"),
-            "p99_503_ms": sorted(rejected)[min(len(rejected) - 1, int(0.99 * len(rejected)))] * 1e3 if rejected else float("nan"),
-            "max_503_ms": max(rejected) * 1e3 if rejected else float("nan"), "statuses": statuses}
+    return {
+        "clients": clients,
+        "requests": sum(statuses.values()),
+        "ok": len(lat),
+        "errors": sum(statuses.values()) - len(lat),
+        "rps": len(lat) / wall,
+        "p50_ms": statistics.median(lat) * 1e3 if lat else float("nan"),
+        "p95_ms": pct(0.95),
+        "p99_ms": pct(0.99),
+        "p50_503_ms": statistics.median(rejected) * 1e3 if rejected else float("nan"),
+        "p99_503_ms": sorted(rejected)[min(len(rejected) - 1, int(0.99 * len(rejected)))] * 1e3 if rejected else float("nan"),
+        "max_503_ms": max(rejected) * 1e3 if rejected else float("nan"),
+        "statuses": statuses,
+    }
 
 
 def _free_port() -> int:
@@ -145,8 +156,13 @@ def start_server(extra: list[str]) -> tuple[subprocess.Popen, str]:
     # stderr goes to a file, not a pipe nobody reads: under overload every 503 logs a warning,
     # and a full pipe would block the server's event loop on its next log line.
     log = tempfile.TemporaryFile(mode="w+")
-    proc = subprocess.Popen([sys.executable, "-m", "service", "--port", str(port), "--log-level", "warning", *extra],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=log, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service", "--port", str(port), "--log-level", "warning", *extra],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=log,
+        text=True,
+    )
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
@@ -199,9 +215,15 @@ def main(argv: list[str] | None = None) -> int:
             row["peak_rss_mb"] = sampler.stop() / 2**20 if pid else float("nan")
             statuses = row.pop("statuses")
             rows.append(row)
-            params = {"model": f"{model['name']}@{model['version']}", "device": model["device"], "clients": clients,
-                      "seconds": args.seconds, "objects": args.objects or len(objects), "size": args.size,
-                      "honour_retry_after": args.honour_retry_after}
+            params = {
+                "model": f"{model['name']}@{model['version']}",
+                "device": model["device"],
+                "clients": clients,
+                "seconds": args.seconds,
+                "objects": args.objects or len(objects),
+                "size": args.size,
+                "honour_retry_after": args.honour_retry_after,
+            }
             for metric in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "p50_503_ms", "p99_503_ms", "max_503_ms", "peak_rss_mb"):
                 if math.isfinite(row[metric]):  # no peak RSS for a --url server without --pid
                     records.append(record("load", params, metric, row[metric]))

@@ -37,8 +37,11 @@ def single_colour_parts(width: int, height: int) -> dict:
     rgb = cv2.imencode(".png", np.full((height, width, 3), 128, np.uint8))[1].tobytes()
     depth = cv2.imencode(".png", np.full((height, width), 700, np.uint16))[1].tobytes()
     K = {"fx": fx, "fy": fx, "cx": width / 2, "cy": height / 2}
-    return {"rgb": ("rgb.png", rgb, "image/png"), "depth": ("depth.png", depth, "image/png"),
-            "intrinsics": (None, json.dumps(K).encode(), "application/json")}
+    return {
+        "rgb": ("rgb.png", rgb, "image/png"),
+        "depth": ("depth.png", depth, "image/png"),
+        "intrinsics": (None, json.dumps(K).encode(), "application/json"),
+    }
 
 
 def measure(url: str, pid: int, parts: dict, clients: int) -> dict:

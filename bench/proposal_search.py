@@ -84,9 +84,7 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
                     ranks.append((0.0, False))
                     continue
                 totals["crops"] += 1
-                ok = any(
-                    score_instance(0, 0, inst, entry, pose.R, pose.t, pose.confidence, 0.0, 0.0).success for inst in instances
-                )
+                ok = any(score_instance(0, 0, inst, entry, pose.R, pose.t, pose.confidence, 0.0, 0.0).success for inst in instances)
                 ranks.append((pose.confidence, ok))
             scores = [float(p.score) for p in (scene.proposals or {}).get(oid, [])][: len(ranks)]
             traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks, scores))
@@ -147,14 +145,18 @@ def main() -> int:
     per_crop_ms = (totals["registration_ms"] + totals["proposal_crops_ms"]) / max(totals["crops"], 1.0)
     base = {"split": str(args.split), "model": args.model, "estimator": overrides, "max_rank": args.max_rank}
     records = [record("proposal_search", base, "ms_per_crop", per_crop_ms)]
-    print(f"{int(frames)} frames, {int(totals['crops'])} crops searched; per frame: "
-          + ", ".join(f"{k[:-3]} {v / frames:.0f} ms" for k, v in totals.items() if k.endswith("_ms"))
-          + f"; {per_crop_ms:.0f} ms per crop (search + later-rank network share)")
+    print(
+        f"{int(frames)} frames, {int(totals['crops'])} crops searched; per frame: "
+        + ", ".join(f"{k[:-3]} {v / frames:.0f} ms" for k, v in totals.items() if k.endswith("_ms"))
+        + f"; {per_crop_ms:.0f} ms per crop (search + later-rank network share)"
+    )
     threshold = estimator.instance_threshold
     rows = []
     grid = itertools.product(
-        [int(v) for v in args.per_object.split(",")], [int(v) for v in args.per_neutral.split(",")],
-        [float(v) for v in args.stop.split(",")], [float(v) for v in args.min_score.split(",")],
+        [int(v) for v in args.per_object.split(",")],
+        [int(v) for v in args.per_neutral.split(",")],
+        [float(v) for v in args.stop.split(",")],
+        [float(v) for v in args.min_score.split(",")],
     )
     for per_object, per_neutral, stop, min_score in grid:
         result = replay(traces, min(per_object, args.max_rank), min(per_neutral, args.max_rank), stop, min_score, threshold)

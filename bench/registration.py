@@ -30,8 +30,13 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--inlier-ratios", type=float, nargs="+", default=[0.05, 0.1, 0.3])
     parser.add_argument("--iterations", type=int, nargs="+", default=[1000, 10000, 50000])
     parser.add_argument("--backends", nargs="+", default=["open3d", "torch"], choices=["open3d", "torch"])
-    parser.add_argument("--sampling", nargs="+", default=["uniform"], choices=["uniform", "compatible"],
-                        help="torch triple sampling (Open3D always draws uniformly)")
+    parser.add_argument(
+        "--sampling",
+        nargs="+",
+        default=["uniform"],
+        choices=["uniform", "compatible"],
+        help="torch triple sampling (Open3D always draws uniformly)",
+    )
     parser.add_argument("--devices", nargs="+", default=None, help="torch devices (default: cpu, and cuda if present)")
     parser.add_argument("--trials", type=int, default=3, help="random poses per object")
     parser.add_argument("--pairs", type=int, default=1000, help="correspondences per problem")
@@ -65,9 +70,7 @@ from records import record, write_records  # noqa: E402
 DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "data" / "lmo" / "models"
 
 
-def make_problem(
-    obj: ObjectModel, inlier_ratio: float, n_pairs: int, n_scene: int, noise_mm: float, rng: np.random.Generator
-) -> dict:
+def make_problem(obj: ObjectModel, inlier_ratio: float, n_pairs: int, n_scene: int, noise_mm: float, rng: np.random.Generator) -> dict:
     """Model points, scene points, pairs and the true pose of one synthetic registration problem."""
     points, _, normals = sample_surface(obj, 4096, rng)
     points, normals = points.astype(np.float64), normals.astype(np.float64)
@@ -118,16 +121,27 @@ def speedups(rows: list[dict]) -> list[dict]:
     """Open3D time / torch time for every torch row with an Open3D row of the same problem set."""
     out = []
     for row in rows:
-        ref = next((r for r in rows if r["backend"] == "open3d" and r["inlier ratio"] == row["inlier ratio"]
-                    and r["iterations"] == row["iterations"]), None)
+        ref = next(
+            (
+                r
+                for r in rows
+                if r["backend"] == "open3d" and r["inlier ratio"] == row["inlier ratio"] and r["iterations"] == row["iterations"]
+            ),
+            None,
+        )
         if row["backend"] != "torch" or ref is None:
             continue
-        out.append({
-            "inlier ratio": row["inlier ratio"], "iterations": row["iterations"], "device": row["device"],
-            "sampling": row["sampling"],
-            "speed-up vs open3d": ref["median ms"] / max(row["median ms"], 1e-9),
-            "success torch": row["success"], "success open3d": ref["success"],
-        })
+        out.append(
+            {
+                "inlier ratio": row["inlier ratio"],
+                "iterations": row["iterations"],
+                "device": row["device"],
+                "sampling": row["sampling"],
+                "speed-up vs open3d": ref["median ms"] / max(row["median ms"], 1e-9),
+                "success torch": row["success"],
+                "success open3d": ref["success"],
+            }
+        )
     return out
 
 
@@ -137,8 +151,11 @@ def run(args: argparse.Namespace) -> list[dict]:
     objects = load_catalogue(args.models or DEFAULT_MODELS, object_ids=args.objects)
     rng = np.random.default_rng(args.seed)
     problems = {
-        ratio: [(obj, make_problem(obj, ratio, args.pairs, args.scene_points, args.noise_mm, rng))
-                for obj in objects for _ in range(args.trials)]
+        ratio: [
+            (obj, make_problem(obj, ratio, args.pairs, args.scene_points, args.noise_mm, rng))
+            for obj in objects
+            for _ in range(args.trials)
+        ]
         for ratio in args.inlier_ratios
     }
     runs = [("open3d", "cpu", "uniform")] if "open3d" in args.backends else []
@@ -146,24 +163,39 @@ def run(args: argparse.Namespace) -> list[dict]:
     # Warm-up: first calls pay for lazy initialisation (CUDA context, OpenMP pool).
     warm = problems[args.inlier_ratios[0]][0][1]
     for backend, device, sampling in runs:
-        register(warm["points"], warm["scene"], warm["pairs"],
-                 RegistrationConfig(backend=backend, device=device, sampling=sampling))
+        register(warm["points"], warm["scene"], warm["pairs"], RegistrationConfig(backend=backend, device=device, sampling=sampling))
 
     records, rows = [], []
     for ratio in args.inlier_ratios:
         for iterations in args.iterations:
             for backend, device, sampling in runs:
-                cfg = RegistrationConfig(backend=backend, device=device, max_iterations=iterations,
-                                         inlier_distance_mm=args.inlier_distance_mm, seed=args.seed, sampling=sampling)
+                cfg = RegistrationConfig(
+                    backend=backend,
+                    device=device,
+                    max_iterations=iterations,
+                    inlier_distance_mm=args.inlier_distance_mm,
+                    seed=args.seed,
+                    sampling=sampling,
+                )
                 result = measure(problems[ratio], cfg, args.repeats)
-                params = {"backend": backend, "device": device, "iterations": iterations, "inlier_ratio": ratio,
-                          "threads": args.threads, "sampling": sampling}
+                params = {
+                    "backend": backend,
+                    "device": device,
+                    "iterations": iterations,
+                    "inlier_ratio": ratio,
+                    "threads": args.threads,
+                    "sampling": sampling,
+                }
                 for metric, key in (("success_rate", "success"), ("time_ms_median", "median ms")):
                     records.append(record("registration", params, metric, result[key]))
-                rows.append({"inlier ratio": ratio, "iterations": iterations, "backend": backend, "device": device,
-                             "sampling": sampling, **result})
-                print(f"ratio {ratio:.2f} iters {iterations:>6} {backend:>6}/{device:<4} {sampling:>10} "
-                      f"success {result['success']:.2f} median {result['median ms']:8.1f} ms", flush=True)
+                rows.append(
+                    {"inlier ratio": ratio, "iterations": iterations, "backend": backend, "device": device, "sampling": sampling, **result}
+                )
+                print(
+                    f"ratio {ratio:.2f} iters {iterations:>6} {backend:>6}/{device:<4} {sampling:>10} "
+                    f"success {result['success']:.2f} median {result['median ms']:8.1f} ms",
+                    flush=True,
+                )
     print()
     print(format_table(rows, fmt="markdown"))
     if speed := speedups(rows):

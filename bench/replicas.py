@@ -123,7 +123,9 @@ class _Proxy(BaseHTTPRequestHandler):
         else:
             try:
                 answer = server.client().request(
-                    self.command, f"{backend}{self.path}", content=body,
+                    self.command,
+                    f"{backend}{self.path}",
+                    content=body,
                     headers={k: v for k, v in self.headers.items() if k.lower() in ("content-type", "accept")},
                 )
                 status, headers, content = answer.status_code, {"content-type": answer.headers.get("content-type", "")}, answer.content
@@ -174,7 +176,8 @@ def _request_parts() -> dict:
     rgb, depth, K, boxes = render_frames(DEFAULT_MODELS, 1, seed=3, size=(640, 480), scene_objects=3)[0]
     box = boxes[0]
     return {
-        "rgb": ("rgb.png", rgb, "image/png"), "depth": ("depth.png", depth, "image/png"),
+        "rgb": ("rgb.png", rgb, "image/png"),
+        "depth": ("depth.png", depth, "image/png"),
         "intrinsics": (None, json.dumps({"K": K.tolist()}).encode(), "application/json"),
         "objects": (None, json.dumps([box.object_id]).encode(), "application/json"),
         "detections": (None, json.dumps([{"object_id": box.object_id, "bbox": list(box.bbox)}]).encode(), "application/json"),
@@ -202,8 +205,14 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.update({**S3_ENV, "AWS_ENDPOINT_URL": s3_url})
     balancer = None
     try:
-        procs.append(subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(s3_port)],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(s3_port)],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                env=env,
+            )
+        )
         _wait(lambda: httpx.get(s3_url, timeout=1).status_code < 500, 60, "the S3 server", procs[0])
         root = f"s3://{BUCKET}/bench"
         first = _seed_bucket(s3_url, root)
@@ -217,11 +226,37 @@ def main(argv: list[str] | None = None) -> int:
             if args.logs:
                 args.logs.mkdir(parents=True, exist_ok=True)
                 log = open(args.logs / f"replica-{i}.log", "w")  # noqa: SIM115 - closed with the process
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(port), "--model-store", root,
-                 "--model", "lmo@production", "--device", "cpu", "--reload-poll-s", str(args.poll_s),
-                 "--cpu-threads", "1", "--solve-workers", "1", "--log-level", "info" if args.logs else "warning"],
-                cwd=REPO, env=replica_env, stdout=log, stderr=log))
+            procs.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "service",
+                        "--host",
+                        "127.0.0.1",
+                        "--port",
+                        str(port),
+                        "--model-store",
+                        root,
+                        "--model",
+                        "lmo@production",
+                        "--device",
+                        "cpu",
+                        "--reload-poll-s",
+                        str(args.poll_s),
+                        "--cpu-threads",
+                        "1",
+                        "--solve-workers",
+                        "1",
+                        "--log-level",
+                        "info" if args.logs else "warning",
+                    ],
+                    cwd=REPO,
+                    env=replica_env,
+                    stdout=log,
+                    stderr=log,
+                )
+            )
             urls.append(f"http://127.0.0.1:{port}")
         for url, proc in zip(urls, procs[1:]):
             _wait(lambda url=url: httpx.get(f"{url}/readyz", timeout=2).status_code == 200, 300, f"{url} ready", proc)
@@ -284,9 +319,15 @@ def main(argv: list[str] | None = None) -> int:
     after = [a for a in answers if a[0] > moved_at + max(switched.values(), default=0.0) and a[1] == 200]
     switch = sorted(switched.values())
     row = {
-        "replicas": args.replicas, "clients": args.clients, "poll_s": args.poll_s, "requests": len(answers),
-        "failed": len(failed), "switched": len(switch), "switch_max_s": max(switch, default=float("nan")),
-        "switch_min_s": min(switch, default=float("nan")), "goal_s": 2 * args.poll_s,
+        "replicas": args.replicas,
+        "clients": args.clients,
+        "poll_s": args.poll_s,
+        "requests": len(answers),
+        "failed": len(failed),
+        "switched": len(switch),
+        "switch_max_s": max(switch, default=float("nan")),
+        "switch_min_s": min(switch, default=float("nan")),
+        "goal_s": 2 * args.poll_s,
         "p50_ms": statistics.median(latencies) * 1e3 if latencies else float("nan"),
         "p95_ms": latencies[int(0.95 * (len(latencies) - 1))] * 1e3 if latencies else float("nan"),
         "rps": len(latencies) / (answers[-1][0] - answers[0][0]) if len(answers) > 1 else float("nan"),
@@ -298,11 +339,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"failed answers: {sorted({str(a[1]) for a in failed})}", file=sys.stderr)
     print(format_table([row], floatfmt=".2f"))
     if args.json:
-        params = {"replicas": args.replicas, "clients": args.clients, "poll_s": args.poll_s, "model": first,
-                  "device": "cpu", "balancer": "round robin over ready replicas"}
+        params = {
+            "replicas": args.replicas,
+            "clients": args.clients,
+            "poll_s": args.poll_s,
+            "model": first,
+            "device": "cpu",
+            "balancer": "round robin over ready replicas",
+        }
         metrics = ["requests", "failed", "switched", "switch_max_s", "switch_min_s", "p50_ms", "p95_ms", "rps", "startup_s"]
-        write_records(args.json, [record("replicas", params, m, row[m]) for m in metrics if row[m] == row[m]]
-                      + [record("replicas", params, "stale_after_switch", stale)])
+        write_records(
+            args.json,
+            [record("replicas", params, m, row[m]) for m in metrics if row[m] == row[m]]
+            + [record("replicas", params, "stale_after_switch", stale)],
+        )
     return 0 if not failed and len(switch) == args.replicas else 1
 
 

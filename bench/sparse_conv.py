@@ -40,13 +40,9 @@ def surface_voxels(n_voxels: int, rng: np.random.Generator) -> np.ndarray:
     half = 0.5 * np.sqrt(max(area_mm2 - 0.5 * sphere_area, 0.25 * area_mm2))
     n_pts = int(8 * area_mm2 / VOXEL_MM**2)
     n_plane = int(n_pts * (2 * half) ** 2 / ((2 * half) ** 2 + sphere_area))
-    plane = np.column_stack(
-        [rng.uniform(-half, half, (n_plane, 2)), rng.normal(0.0, 0.3, n_plane)]
-    )
+    plane = np.column_stack([rng.uniform(-half, half, (n_plane, 2)), rng.normal(0.0, 0.3, n_plane)])
     parts = [plane]
-    centres = np.column_stack(
-        [rng.uniform(-0.7 * half, 0.7 * half, (6, 2)), sphere_r]
-    )
+    centres = np.column_stack([rng.uniform(-0.7 * half, 0.7 * half, (6, 2)), sphere_r])
     for c, r in zip(centres, sphere_r, strict=True):
         m = int((n_pts - n_plane) * r**2 / np.sum(sphere_r**2))
         d = rng.normal(size=(m, 3))
@@ -82,9 +78,7 @@ def _peak_rss_mb(reset_ok: bool) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_case(
-    net_name: str, voxels: int, device: str, threads: int, pass_: str, repeats: int
-) -> dict:
+def run_case(net_name: str, voxels: int, device: str, threads: int, pass_: str, repeats: int) -> dict:
     """Time one case in this process; returns latencies (ms) and the peak memory delta (MB)."""
     torch.set_num_threads(threads)
     rng = np.random.default_rng(0)
@@ -134,18 +128,13 @@ def run_case(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     parser.add_argument("--net", nargs="+", default=["MinkUNet34"], choices=sorted(ARCH_PRESETS))
     parser.add_argument("--voxels", nargs="+", type=int, default=[20000, 50000])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--passes", nargs="+", default=["forward", "forward_backward"],
-                        choices=["forward", "forward_backward"])
-    parser.add_argument(
-        "--devices", nargs="+", default=None, help="default: cpu, and cuda if present"
-    )
+    parser.add_argument("--passes", nargs="+", default=["forward", "forward_backward"], choices=["forward", "forward_backward"])
+    parser.add_argument("--devices", nargs="+", default=None, help="default: cpu, and cuda if present")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--worker", type=str, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -164,32 +153,39 @@ def main() -> None:
                 for pass_ in args.passes:
                     spec = json.dumps([net_name, voxels, device, args.threads, pass_])
                     proc = subprocess.run(
-                        [sys.executable, __file__, "--worker", spec,
-                         "--repeats", str(args.repeats)],
-                        check=True, capture_output=True, text=True,
+                        [sys.executable, __file__, "--worker", spec, "--repeats", str(args.repeats)],
+                        check=True,
+                        capture_output=True,
+                        text=True,
                     )
                     res = json.loads(proc.stdout.strip().splitlines()[-1])
-                    params = {"net": net_name, "voxels": voxels, "device": device,
-                              "threads": args.threads if device == "cpu" else None, "pass": pass_}
+                    params = {
+                        "net": net_name,
+                        "voxels": voxels,
+                        "device": device,
+                        "threads": args.threads if device == "cpu" else None,
+                        "pass": pass_,
+                    }
                     mem_metric = "peak_rss_mb" if device == "cpu" else "peak_cuda_mb"
                     records += [
                         record("sparse_conv", params, "latency_ms_median", round(res["median_ms"], 1)),
                         record("sparse_conv", params, "cpu_ms_median", round(res["cpu_ms"], 1)),
                         record("sparse_conv", params, mem_metric, round(res["peak_mb"], 1)),
                     ]
-                    rows.append((net_name, res["voxels_actual"], device, pass_,
-                                 res["median_ms"], res["min_ms"], res["cpu_ms"], res["peak_mb"]))
-                    print(f"{net_name:18s} {res['voxels_actual']:>7d} {device:5s} {pass_:17s} "
-                          f"median {res['median_ms']:8.1f} ms  min {res['min_ms']:8.1f} ms  "
-                          f"cpu {res['cpu_ms']:8.1f} ms  peak +{res['peak_mb']:7.1f} MB",
-                          flush=True)
+                    rows.append(
+                        (net_name, res["voxels_actual"], device, pass_, res["median_ms"], res["min_ms"], res["cpu_ms"], res["peak_mb"])
+                    )
+                    print(
+                        f"{net_name:18s} {res['voxels_actual']:>7d} {device:5s} {pass_:17s} "
+                        f"median {res['median_ms']:8.1f} ms  min {res['min_ms']:8.1f} ms  "
+                        f"cpu {res['cpu_ms']:8.1f} ms  peak +{res['peak_mb']:7.1f} MB",
+                        flush=True,
+                    )
     load = os.getloadavg()
     print(f"\nthreads={args.threads}  load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-    print(f"{'net':18s} {'voxels':>7s} {'dev':5s} {'pass':17s} {'median ms':>10s} "
-          f"{'min ms':>9s} {'cpu ms':>9s} {'peak MB':>8s}")
+    print(f"{'net':18s} {'voxels':>7s} {'dev':5s} {'pass':17s} {'median ms':>10s} {'min ms':>9s} {'cpu ms':>9s} {'peak MB':>8s}")
     for r in rows:
-        print(f"{r[0]:18s} {r[1]:>7d} {r[2]:5s} {r[3]:17s} {r[4]:10.1f} {r[5]:9.1f} "
-              f"{r[6]:9.1f} {r[7]:8.1f}")
+        print(f"{r[0]:18s} {r[1]:>7d} {r[2]:5s} {r[3]:17s} {r[4]:10.1f} {r[5]:9.1f} {r[6]:9.1f} {r[7]:8.1f}")
     print("cpu ms: process CPU time of all threads (less sensitive to other load than wall time)")
     if args.json is not None:
         write_records(args.json, records)

@@ -1,6 +1,6 @@
 """Benchmark: synthetic RGB-D frames per second (render only, and render + write a BOP split).
 
-    python bench/synth.py [--frames 40] [--frames-per-scene 10] [--size 640x480] [--workers 1,2] [--json PATH]
+python bench/synth.py [--frames 40] [--frames-per-scene 10] [--size 640x480] [--workers 1,2] [--json PATH]
 """
 
 from __future__ import annotations
@@ -60,8 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             start, cpu = time.perf_counter(), cpu_seconds()
             render_split(args.models, Path(tmp) / "split", scenes, args.seed, cfg, workers=workers, progress=False)
             took, cpu = time.perf_counter() - start, cpu_seconds() - cpu
-        params = {"size": args.size, "frames": frames, "frames_per_scene": args.frames_per_scene,
-                  "workers": workers, "write": True}
+        params = {"size": args.size, "frames": frames, "frames_per_scene": args.frames_per_scene, "workers": workers, "write": True}
         records.append(record("synth", params, "frames_per_s", frames / took))
         records.append(record("synth", params, "cpu_s_per_frame", cpu / frames))
 
@@ -69,8 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     print("| size | frames | workers | writes BOP | frames/s | CPU s/frame |\n|---|---|---|---|---|---|")
     for fps, cpu_rec in zip(records[::2], records[1::2]):
         q = fps["params"]
-        print(f"| {q['size']} | {q['frames']} | {q['workers']} | {'yes' if q['write'] else 'no'} "
-              f"| {fps['value']:.2f} | {cpu_rec['value']:.3f} |")
+        print(
+            f"| {q['size']} | {q['frames']} | {q['workers']} | {'yes' if q['write'] else 'no'} "
+            f"| {fps['value']:.2f} | {cpu_rec['value']:.3f} |"
+        )
     if args.json:
         write_records(args.json, records)
     return 0

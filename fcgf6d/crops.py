@@ -21,8 +21,14 @@ __all__ = ["crops_of", "cut_crop", "fallback_centres", "in_box_region"]
 
 
 def cut_crop(
-    points_mm: np.ndarray, colors: np.ndarray, pixels: np.ndarray, coords: np.ndarray | None,
-    det: Detection, bundle: ModelBundle, rng: np.random.Generator, centre: np.ndarray | None = None,
+    points_mm: np.ndarray,
+    colors: np.ndarray,
+    pixels: np.ndarray,
+    coords: np.ndarray | None,
+    det: Detection,
+    bundle: ModelBundle,
+    rng: np.random.Generator,
+    centre: np.ndarray | None = None,
 ) -> SceneCrop | None:
     """The points of (points_mm (N, 3) mm, colors (N, 3), pixels (N, 2)) within crop_factor x
     diameter of `centre` (3,) mm (default: the median of those inside the detection box).
@@ -47,13 +53,26 @@ def cut_crop(
         rows, crop_coords = inside[vox.representative[sel]], vox.coords[sel]
     else:
         rows, crop_coords = inside, coords[inside]
-    return SceneCrop(int(det.object_id), tuple(det.bbox), points_mm[rows], colors[rows], pixels[rows], crop_coords, in_box[rows],
-                     np.asarray(centre, np.float64))
+    return SceneCrop(
+        int(det.object_id),
+        tuple(det.bbox),
+        points_mm[rows],
+        colors[rows],
+        pixels[rows],
+        crop_coords,
+        in_box[rows],
+        np.asarray(centre, np.float64),
+    )
 
 
 def fallback_centres(
-    points_mm: np.ndarray, pixels: np.ndarray, bbox: tuple[float, float, float, float], K: np.ndarray, diameter_mm: float,
-    ray_quantiles: Sequence[float], depth_bands: Sequence[tuple[float, float]],
+    points_mm: np.ndarray,
+    pixels: np.ndarray,
+    bbox: tuple[float, float, float, float],
+    K: np.ndarray,
+    diameter_mm: float,
+    ray_quantiles: Sequence[float],
+    depth_bands: Sequence[tuple[float, float]],
 ) -> list[np.ndarray]:
     """Alternative crop centres (3,) mm for a detection whose first crop gave a doubtful pose.
 
@@ -83,7 +102,7 @@ def fallback_centres(
     n = len(by_depth)
     for lo, hi in depth_bands:
         first = min(int(lo * n), n - 1)
-        centres.append(np.median(by_depth[first:max(int(hi * n), first + 1)], axis=0))
+        centres.append(np.median(by_depth[first : max(int(hi * n), first + 1)], axis=0))
     return centres
 
 

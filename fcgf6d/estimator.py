@@ -118,9 +118,13 @@ class PoseEstimator:
         if unboxed and uses_crops and self.cfg.proposals:
             proposal_start = time.perf_counter()
             proposals = object_proposals(
-                points, colors, frame.K, depth_mm.shape,
+                points,
+                colors,
+                frame.K,
+                depth_mm.shape,
                 [(i, self.bundle.objects[i].diameter_mm, self.chroma[i]) for i in unboxed],
-                self.proposal_counts, self.cfg.proposal,
+                self.proposal_counts,
+                self.cfg.proposal,
             )
             detections = [*detections, *proposal_detections(proposals, 0)]
             proposals_ms = (time.perf_counter() - proposal_start) * 1e3
@@ -169,8 +173,7 @@ class PoseEstimator:
         dim = next(iter(self.bundle.objects.values())).features.shape[1]
         empty = torch.zeros((0, dim), device=self.bundle.device)
         return [
-            SceneFeatures(whole=by_cloud.get(id(scene), empty), crops=[by_cloud.get(id(c), empty) for c in scene.crops])
-            for scene in scenes
+            SceneFeatures(whole=by_cloud.get(id(scene), empty), crops=[by_cloud.get(id(c), empty) for c in scene.crops]) for scene in scenes
         ]
 
     def _cloud_features(self, clouds: Sequence[PreparedScene | SceneCrop]) -> list[torch.Tensor]:
@@ -181,7 +184,10 @@ class PoseEstimator:
         feats_in = [cloud.colors if use_rgb else np.ones((len(cloud.colors), 1), np.float32) for cloud in clouds]
         with torch.inference_mode():
             feats = compute_features(
-                self.bundle.scene_net, [cloud.coords for cloud in clouds], feats_in, self.bundle.device,
+                self.bundle.scene_net,
+                [cloud.coords for cloud in clouds],
+                feats_in,
+                self.bundle.device,
                 autocast=self.bundle.device.type == "cuda",
             )
         if self.bundle.preprocess.normalize_features:
@@ -250,7 +256,9 @@ class PoseEstimator:
         unboxed = scene.proposals is not None and any(e.id not in boxes for e in entries)
         can_cut = scene.crop_source is not None
         for stage, runs in (
-            ("refine", refine), ("recentre", self.cfg.recentre and can_cut), ("fallback", self.cfg.fallback and can_cut),
+            ("refine", refine),
+            ("recentre", self.cfg.recentre and can_cut),
+            ("fallback", self.cfg.fallback and can_cut),
             ("proposal_crops", unboxed),
         ):
             if not runs:

@@ -32,9 +32,7 @@ def make_sparse_batch(
         input order, after those of clouds 0 .. i-1.
     """
     if len(coords_list) != len(feats_list):
-        raise ValueError(
-            f"got {len(coords_list)} coordinate sets but {len(feats_list)} feature sets"
-        )
+        raise ValueError(f"got {len(coords_list)} coordinate sets but {len(feats_list)} feature sets")
     if not coords_list:
         raise ValueError("make_sparse_batch needs at least one cloud")
     device = torch.device(device)
@@ -46,9 +44,7 @@ def make_sparse_batch(
         if ci.dim() != 2 or ci.shape[1] != 3:
             raise ValueError(f"coords_list[{i}] must have shape (M, 3), got {tuple(ci.shape)}")
         if fi.dim() != 2 or fi.shape[0] != ci.shape[0]:
-            raise ValueError(
-                f"feats_list[{i}] must have shape ({ci.shape[0]}, C), got {tuple(fi.shape)}"
-            )
+            raise ValueError(f"feats_list[{i}] must have shape ({ci.shape[0]}, C), got {tuple(fi.shape)}")
         if channels is not None and fi.shape[1] != channels:
             raise ValueError(f"feats_list[{i}] has {fi.shape[1]} channels, cloud 0 has {channels}")
         channels = fi.shape[1]
@@ -89,9 +85,7 @@ def compute_features(
     device = torch.device(device)
     x = make_sparse_batch(coords_list, feats_list, device)
     use_autocast = autocast and device.type == "cuda"
-    with torch.no_grad(), torch.autocast(
-        device.type, dtype=_autocast_dtype(device), enabled=use_autocast
-    ):
+    with torch.no_grad(), torch.autocast(device.type, dtype=_autocast_dtype(device), enabled=use_autocast):
         out = net(x)
     counts = [int(c.shape[0]) for c in coords_list]
     return list(torch.split(out.feats.float(), counts))

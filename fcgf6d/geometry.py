@@ -104,9 +104,7 @@ def backproject(
 
 # Kernels of Ku et al., "In Defense of Classical Image Processing: Fast Depth Completion on the
 # CPU" (CRV 2018), the hole filling PVN3D and FCGF6D apply to LM-O / YCB-V depth.
-_DIAMOND_5 = np.array(
-    [[0, 0, 1, 0, 0], [0, 1, 1, 1, 0], [1, 1, 1, 1, 1], [0, 1, 1, 1, 0], [0, 0, 1, 0, 0]], dtype=np.uint8
-)
+_DIAMOND_5 = np.array([[0, 0, 1, 0, 0], [0, 1, 1, 1, 0], [1, 1, 1, 1, 1], [0, 1, 1, 1, 0], [0, 0, 1, 0, 0]], dtype=np.uint8)
 _FULL_5 = np.ones((5, 5), np.uint8)
 _FULL_7 = np.ones((7, 7), np.uint8)
 _FULL_31 = np.ones((31, 31), np.uint8)

@@ -21,18 +21,12 @@ _SERIAL_ELEMENTS = 32_768  # torch's CPU grain size: smaller element-wise ops ru
 def _check_features(obj_feats: torch.Tensor, scene_feats: torch.Tensor) -> None:
     if obj_feats.ndim != 2 or scene_feats.ndim != 2:
         raise ValueError(
-            f"features must be 2-d (M, F) and (N, F), got obj_feats {tuple(obj_feats.shape)} "
-            f"and scene_feats {tuple(scene_feats.shape)}"
+            f"features must be 2-d (M, F) and (N, F), got obj_feats {tuple(obj_feats.shape)} and scene_feats {tuple(scene_feats.shape)}"
         )
     if obj_feats.shape[1] != scene_feats.shape[1]:
-        raise ValueError(
-            f"feature widths differ: obj_feats {tuple(obj_feats.shape)}, "
-            f"scene_feats {tuple(scene_feats.shape)}"
-        )
+        raise ValueError(f"feature widths differ: obj_feats {tuple(obj_feats.shape)}, scene_feats {tuple(scene_feats.shape)}")
     if obj_feats.device != scene_feats.device:
-        raise ValueError(
-            f"features are on different devices: {obj_feats.device} and {scene_feats.device}"
-        )
+        raise ValueError(f"features are on different devices: {obj_feats.device} and {scene_feats.device}")
     if not obj_feats.is_floating_point() or not scene_feats.is_floating_point():
         raise ValueError("features must be floating point tensors")
 
@@ -47,9 +41,7 @@ def _tile_shape(m: int, n: int, budget_mb: float, element_size: int) -> tuple[in
     return rows, cols
 
 
-def _distance_tile(
-    a: torch.Tensor, a_sq: torch.Tensor, b: torch.Tensor, b_sq: torch.Tensor, buffer: torch.Tensor
-) -> torch.Tensor:
+def _distance_tile(a: torch.Tensor, a_sq: torch.Tensor, b: torch.Tensor, b_sq: torch.Tensor, buffer: torch.Tensor) -> torch.Tensor:
     """Squared L2 distances (rows, cols) between ``a`` (rows, F) and ``b`` (cols, F).
 
     Written into the front of the flat ``buffer`` so that no tile-sized memory is allocated per
@@ -188,5 +180,3 @@ def mutual_nearest(
     first.scatter_reduce_(0, scene_idx, obj_idx, reduce="amin")
     keep = first[scene_idx] == obj_idx
     return torch.stack([obj_idx[keep], scene_idx[keep]], dim=1)
-
-

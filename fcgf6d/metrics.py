@@ -49,8 +49,7 @@ def _transform(p: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.einsum("ij,nj->ni", R, p) + t  # einsum: BLAS matmul is slow for (N, 3) on few busy cores
 
 
-def add(points_mm: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
-        R_est: np.ndarray | None, t_est: np.ndarray | None) -> float:
+def add(points_mm: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, R_est: np.ndarray | None, t_est: np.ndarray | None) -> float:
     """ADD (mm): mean distance between model points (N, 3) under the true and the estimated pose."""
     if R_est is None or t_est is None:
         return math.inf
@@ -59,8 +58,7 @@ def add(points_mm: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
     return float(np.linalg.norm(_transform(p, *gt) - _transform(p, *est), axis=1).mean())
 
 
-def adds(points_mm: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
-         R_est: np.ndarray | None, t_est: np.ndarray | None) -> float:
+def adds(points_mm: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, R_est: np.ndarray | None, t_est: np.ndarray | None) -> float:
     """ADD-S (mm): mean over true-pose points of the distance to the nearest estimated-pose point."""
     if R_est is None or t_est is None:
         return math.inf
@@ -70,14 +68,16 @@ def adds(points_mm: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
     return float(np.mean(dist))
 
 
-def add_or_adds(points_mm: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, R_est: np.ndarray | None,
-                t_est: np.ndarray | None, symmetric: bool) -> float:
+def add_or_adds(
+    points_mm: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, R_est: np.ndarray | None, t_est: np.ndarray | None, symmetric: bool
+) -> float:
     """ADD(S) (mm): ADD-S for symmetric objects, ADD otherwise."""
     return (adds if symmetric else add)(points_mm, R_gt, t_gt, R_est, t_est)
 
 
-def accuracy_per_object(errors_mm: Mapping[int, Sequence[float]], diameters_mm: Mapping[int, float],
-                        fraction: float = 0.1) -> tuple[dict[int, float], float]:
+def accuracy_per_object(
+    errors_mm: Mapping[int, Sequence[float]], diameters_mm: Mapping[int, float], fraction: float = 0.1
+) -> tuple[dict[int, float], float]:
     """ADD(S)-0.1d: per object the share (in [0, 1]) of errors below ``fraction`` x diameter,
     and their mean over objects (the LM-O convention: per object first, then averaged)."""
     per_object = {}
@@ -142,8 +142,7 @@ def rte_mm(t_gt: np.ndarray, t_est: np.ndarray | None) -> float:
     return float(np.linalg.norm(np.asarray(t_gt, np.float64).reshape(3) - np.asarray(t_est, np.float64).reshape(3)))
 
 
-def inlier_ratio(obj_pts_matched: np.ndarray, scene_pts_matched: np.ndarray, R: np.ndarray, t: np.ndarray,
-                 tau1_mm: float) -> float:
+def inlier_ratio(obj_pts_matched: np.ndarray, scene_pts_matched: np.ndarray, R: np.ndarray, t: np.ndarray, tau1_mm: float) -> float:
     """Share of feature matches that are within ``tau1_mm`` after the true pose.
 
     obj_pts_matched (K, 3) model points and scene_pts_matched (K, 3) camera points, row k of
@@ -178,14 +177,28 @@ class PoseScore:
     success_01d: bool
 
 
-def score_pose(points_mm: np.ndarray, diameter_mm: float, symmetric: bool, R_gt: np.ndarray, t_gt: np.ndarray,
-               R_est: np.ndarray | None, t_est: np.ndarray | None, symmetries: np.ndarray | None = None) -> PoseScore:
+def score_pose(
+    points_mm: np.ndarray,
+    diameter_mm: float,
+    symmetric: bool,
+    R_gt: np.ndarray,
+    t_gt: np.ndarray,
+    R_est: np.ndarray | None,
+    t_est: np.ndarray | None,
+    symmetries: np.ndarray | None = None,
+) -> PoseScore:
     """Every pose metric of one estimate; ``symmetries`` (K, 4, 4) make RRE symmetry-aware."""
     a = add(points_mm, R_gt, t_gt, R_est, t_est)
     s = adds(points_mm, R_gt, t_gt, R_est, t_est)
     a_s = s if symmetric else a
-    return PoseScore(add_mm=a, adds_mm=s, add_s_mm=a_s, rre_deg=rre_deg(R_gt, R_est, symmetries),
-                     rte_mm=rte_mm(t_gt, t_est), success_01d=bool(a_s < 0.1 * diameter_mm))
+    return PoseScore(
+        add_mm=a,
+        adds_mm=s,
+        add_s_mm=a_s,
+        rre_deg=rre_deg(R_gt, R_est, symmetries),
+        rte_mm=rte_mm(t_gt, t_est),
+        success_01d=bool(a_s < 0.1 * diameter_mm),
+    )
 
 
 def _cell(value: Any, floatfmt: str) -> str:
@@ -196,8 +209,12 @@ def _cell(value: Any, floatfmt: str) -> str:
     return str(value)
 
 
-def format_table(rows: Sequence[Mapping[str, Any] | PoseScore], fmt: Literal["markdown", "json"] = "markdown",
-                 columns: Sequence[str] | None = None, floatfmt: str = ".2f") -> str:
+def format_table(
+    rows: Sequence[Mapping[str, Any] | PoseScore],
+    fmt: Literal["markdown", "json"] = "markdown",
+    columns: Sequence[str] | None = None,
+    floatfmt: str = ".2f",
+) -> str:
     """Render rows (dicts or `PoseScore`) as a Markdown table or a JSON list.
 
     Columns default to the keys of all rows in first-seen order; JSON writes inf/NaN as null.
@@ -205,10 +222,12 @@ def format_table(rows: Sequence[Mapping[str, Any] | PoseScore], fmt: Literal["ma
     dicts = [asdict(r) if isinstance(r, PoseScore) else dict(r) for r in rows]
     cols = list(columns) if columns is not None else list(dict.fromkeys(k for d in dicts for k in d))
     if fmt == "json":
+
         def clean(v: Any) -> Any:
             if isinstance(v, (float, np.floating)):
                 return float(v) if math.isfinite(v) else None
             return v.item() if isinstance(v, np.generic) else v
+
         return json.dumps([{c: clean(d.get(c)) for c in cols} for d in dicts], indent=2)
     if fmt != "markdown":
         raise ValueError(f"fmt must be 'markdown' or 'json', got {fmt!r}")

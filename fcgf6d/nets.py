@@ -25,9 +25,7 @@ from fcgf6d.sparse import (
 )
 
 BlockName = Literal["basic", "bottleneck"]
-ArchName = Literal[
-    "MinkUNet14", "MinkUNet18", "MinkUNet34", "MinkUNet50", "MinkUNet14-small", "custom"
-]
+ArchName = Literal["MinkUNet14", "MinkUNet18", "MinkUNet34", "MinkUNet50", "MinkUNet14-small", "custom"]
 
 _MINK_PLANES = (32, 64, 128, 256, 256, 128, 96, 96)
 # name -> (block, layers, planes, init_dim)
@@ -37,9 +35,7 @@ ARCH_PRESETS: dict[str, tuple[BlockName, tuple[int, ...], tuple[int, ...], int]]
     "MinkUNet34": ("basic", (2, 3, 4, 6, 2, 2, 2, 2), _MINK_PLANES, 32),
     "MinkUNet50": ("bottleneck", (2, 3, 4, 6, 2, 2, 2, 2), _MINK_PLANES, 32),
     # The small CPU model: MinkUNet14 with narrower layers (4.2 M parameters, RGB input).
-    "MinkUNet14-small": (
-        "basic", (1, 1, 1, 1, 1, 1, 1, 1), (32, 64, 128, 128, 128, 64, 48, 48), 16
-    ),
+    "MinkUNet14-small": ("basic", (1, 1, 1, 1, 1, 1, 1, 1), (32, 64, 128, 128, 128, 64, 48, 48), 16),
 }
 _ARCH_FIELDS = ("block", "layers", "planes", "init_dim")
 
@@ -78,10 +74,7 @@ class UNetConfig(BaseModel):
             if given is None:
                 filled[name] = preset[name]
             elif (tuple(given) if isinstance(given, (list, tuple)) else given) != preset[name]:
-                raise ValueError(
-                    f"{name}={given!r} contradicts arch {arch!r} ({preset[name]!r}); "
-                    "use arch='custom' to change it"
-                )
+                raise ValueError(f"{name}={given!r} contradicts arch {arch!r} ({preset[name]!r}); use arch='custom' to change it")
         return filled
 
     @model_validator(mode="after")
@@ -101,9 +94,7 @@ class BasicBlock(nn.Module):
 
     expansion = 1
 
-    def __init__(
-        self, inplanes: int, planes: int, downsample: nn.Module | None, bn_momentum: float
-    ) -> None:
+    def __init__(self, inplanes: int, planes: int, downsample: nn.Module | None, bn_momentum: float) -> None:
         super().__init__()
         self.conv1 = SubMConv3d(inplanes, planes, 3)
         self.norm1 = BatchNorm(planes, momentum=bn_momentum)
@@ -124,9 +115,7 @@ class Bottleneck(nn.Module):
 
     expansion = 4
 
-    def __init__(
-        self, inplanes: int, planes: int, downsample: nn.Module | None, bn_momentum: float
-    ) -> None:
+    def __init__(self, inplanes: int, planes: int, downsample: nn.Module | None, bn_momentum: float) -> None:
         super().__init__()
         self.conv1 = SubMConv3d(inplanes, planes, 1)
         self.norm1 = BatchNorm(planes, momentum=bn_momentum)
@@ -202,9 +191,7 @@ class MinkUNet(nn.Module):
         self.final = SubMConv3d(planes[7] * exp, cfg.out_channels, 1, bias=True)
         self.relu = ReLU(inplace=True)
 
-    def _make_layer(
-        self, block: type[BasicBlock] | type[Bottleneck], planes: int, blocks: int
-    ) -> nn.Sequential:
+    def _make_layer(self, block: type[BasicBlock] | type[Bottleneck], planes: int, blocks: int) -> nn.Sequential:
         m = self.cfg.bn_momentum
         downsample = None
         if self._inplanes != planes * block.expansion:
@@ -273,17 +260,13 @@ class FeaturePair(nn.Module):
     weights); otherwise two independently initialised networks of the same config.
     """
 
-    def __init__(
-        self, cfg: UNetConfig, shared: bool, generator: torch.Generator | None = None
-    ) -> None:
+    def __init__(self, cfg: UNetConfig, shared: bool, generator: torch.Generator | None = None) -> None:
         super().__init__()
         self.cfg = cfg
         self.shared = shared
         self.object_net = build_unet(cfg, generator)
         self.scene_net = self.object_net if shared else build_unet(cfg, generator)
 
-    def forward(
-        self, objects: SparseTensor, scenes: SparseTensor
-    ) -> tuple[SparseTensor, SparseTensor]:
+    def forward(self, objects: SparseTensor, scenes: SparseTensor) -> tuple[SparseTensor, SparseTensor]:
         """Features of a batch of object clouds and a batch of scene clouds."""
         return self.object_net(objects), self.scene_net(scenes)

@@ -33,8 +33,14 @@ __all__ = [
 ]
 
 LMO_NAMES: dict[int, str] = {
-    1: "ape", 5: "can", 6: "cat", 8: "driller",
-    9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher",
+    1: "ape",
+    5: "can",
+    6: "cat",
+    8: "driller",
+    9: "duck",
+    10: "eggbox",
+    11: "glue",
+    12: "holepuncher",
 }
 
 _MODEL_FILE = re.compile(r"^obj_(\d+)\.ply$")
@@ -106,8 +112,9 @@ def _frozen(a: np.ndarray | None) -> np.ndarray | None:
     return a
 
 
-def load_object(ply_path: str | Path, obj_id: int, info: Mapping[str, Any], name: str | None = None,
-                sym_info: Mapping[str, Any] | None = None) -> ObjectModel:
+def load_object(
+    ply_path: str | Path, obj_id: int, info: Mapping[str, Any], name: str | None = None, sym_info: Mapping[str, Any] | None = None
+) -> ObjectModel:
     """Build one `ObjectModel` from its PLY and its models_info entries (``sym_info`` for symmetries)."""
     ply_path = Path(ply_path)
     ply = read_ply(ply_path)
@@ -115,8 +122,10 @@ def load_object(ply_path: str | Path, obj_id: int, info: Mapping[str, Any], name
         raise ValueError(f"{ply_path}: the mesh has no faces")
     sym = dict(info) if sym_info is None else dict(sym_info)
     disc = np.asarray(sym.get("symmetries_discrete", []), dtype=np.float64).reshape(-1, 4, 4)
-    cont = [{"axis": list(map(float, s["axis"])), "offset": list(map(float, s.get("offset", [0, 0, 0])))}
-            for s in sym.get("symmetries_continuous", [])]
+    cont = [
+        {"axis": list(map(float, s["axis"])), "offset": list(map(float, s.get("offset", [0, 0, 0])))}
+        for s in sym.get("symmetries_continuous", [])
+    ]
     texture = uv = None
     if ply.texture_file is not None and ply.uv is not None:
         tex_path = ply_path.parent / ply.texture_file
@@ -149,8 +158,9 @@ def load_object(ply_path: str | Path, obj_id: int, info: Mapping[str, Any], name
     )
 
 
-def load_catalogue(models_dir: str | Path, names: Mapping[int, str] | None = None,
-                   object_ids: Sequence[int] | None = None) -> list[ObjectModel]:
+def load_catalogue(
+    models_dir: str | Path, names: Mapping[int, str] | None = None, object_ids: Sequence[int] | None = None
+) -> list[ObjectModel]:
     """Load every ``obj_<id>.ply`` of a BOP models folder (or only ``object_ids``), sorted by id.
 
     Symmetries are read from ``<models_dir>/../models_eval/models_info.json`` when it exists.
@@ -172,8 +182,7 @@ def load_catalogue(models_dir: str | Path, names: Mapping[int, str] | None = Non
     for obj_id in wanted:
         if obj_id not in info:
             raise ValueError(f"{info_path}: no entry for object {obj_id}")
-        objects.append(load_object(found[obj_id], obj_id, info[obj_id], (names or {}).get(obj_id),
-                                   sym_info.get(obj_id, {})))
+        objects.append(load_object(found[obj_id], obj_id, info[obj_id], (names or {}).get(obj_id), sym_info.get(obj_id, {})))
     return objects
 
 
@@ -193,6 +202,7 @@ def texture_lookup(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
     fx, fy = (x - x0)[:, None].astype(np.float32), (y - y0)[:, None].astype(np.float32)
+
     # Gather the uint8 corners first: converting a 2048^2 texture to float per call is slow.
     def at(r: np.ndarray, c: np.ndarray) -> np.ndarray:
         return texture[r, c].astype(np.float32) * np.float32(1.0 / 255.0)

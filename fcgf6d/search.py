@@ -39,8 +39,14 @@ class ObjectSearch:
     it adds to are shared by every search of a request (instances, regions, extra crops)."""
 
     def __init__(
-        self, bundle: ModelBundle, cfg: EstimatorConfig, confidence_model: ConfidenceModel, entry: ObjectEntry,
-        cloud_features: CloudFeatures, refine: bool, timings: dict[str, float],
+        self,
+        bundle: ModelBundle,
+        cfg: EstimatorConfig,
+        confidence_model: ConfidenceModel,
+        entry: ObjectEntry,
+        cloud_features: CloudFeatures,
+        refine: bool,
+        timings: dict[str, float],
     ) -> None:
         self.bundle, self.cfg, self.confidence_model, self.entry = bundle, cfg, confidence_model, entry
         self.cloud_features, self.refine, self.timings = cloud_features, refine, timings
@@ -94,9 +100,18 @@ class ObjectSearch:
     def _score(self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray, n_pairs: int) -> Best:
         """The candidate (confidence, R, t, evidence, inliers) of the pose (R, t) found by `reg`."""
         features = confidence_features(
-            reg, self.obj_points, self.obj_normals, R, t, scene.depth_mm, scene.K,
-            tol_mm=self.tol_mm, n_pairs=n_pairs, spacing_mm=self.spacing_mm,
-            colors=self.obj_colors, observation=scene.observation(),
+            reg,
+            self.obj_points,
+            self.obj_normals,
+            R,
+            t,
+            scene.depth_mm,
+            scene.K,
+            tol_mm=self.tol_mm,
+            n_pairs=n_pairs,
+            spacing_mm=self.spacing_mm,
+            colors=self.obj_colors,
+            observation=scene.observation(),
         )
         return float(self.confidence_model(features)), R, t, features, reg.inlier_count
 
@@ -113,8 +128,13 @@ class ObjectSearch:
             return R, t
         voxel = self.bundle.preprocess.voxel_mm
         R2, t2, fitness, _ = refine_icp(
-            self.obj_points, self.obj_normals, cloud[keep].astype(np.float64), R, t,
-            max_distance_mm=self.cfg.icp_distance_voxels * voxel, iterations=self.cfg.icp_iterations,
+            self.obj_points,
+            self.obj_normals,
+            cloud[keep].astype(np.float64),
+            R,
+            t,
+            max_distance_mm=self.cfg.icp_distance_voxels * voxel,
+            iterations=self.cfg.icp_iterations,
         )
         return (R2, t2) if fitness > 0 else (R, t)
 
@@ -131,6 +151,12 @@ def pose_result(entry: ObjectEntry, instance: int, best: Best) -> PoseResult:
     """The PoseResult of a search's best candidate."""
     confidence, R, t, features, inlier_count = best
     return PoseResult(
-        entry.id, entry.name, instance, np.asarray(R, np.float64), np.asarray(t, np.float64),
-        confidence, int(inlier_count), tuple(float(v) for v in features),
+        entry.id,
+        entry.name,
+        instance,
+        np.asarray(R, np.float64),
+        np.asarray(t, np.float64),
+        confidence,
+        int(inlier_count),
+        tuple(float(v) for v in features),
     )

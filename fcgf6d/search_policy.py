@@ -107,15 +107,25 @@ class SearchPolicy:
     """
 
     def __init__(
-        self, bundle: ModelBundle, cfg: EstimatorConfig, confidence_model: ConfidenceModel, cloud_features: CloudFeatures,
+        self,
+        bundle: ModelBundle,
+        cfg: EstimatorConfig,
+        confidence_model: ConfidenceModel,
+        cloud_features: CloudFeatures,
         instance_threshold: float,
     ) -> None:
         self.bundle, self.cfg, self.confidence_model = bundle, cfg, confidence_model
         self.cloud_features, self.instance_threshold = cloud_features, instance_threshold
 
     def solve(
-        self, scene: PreparedScene, scene_feats: SceneFeatures, objects: Sequence[tuple[ObjectEntry, list[Box] | None]],
-        max_instances: int, min_confidence: float, refine: bool, should_stop: Callable[[], bool] | None = None,
+        self,
+        scene: PreparedScene,
+        scene_feats: SceneFeatures,
+        objects: Sequence[tuple[ObjectEntry, list[Box] | None]],
+        max_instances: int,
+        min_confidence: float,
+        refine: bool,
+        should_stop: Callable[[], bool] | None = None,
     ) -> tuple[list[PoseResult], list[int], dict[str, float]]:
         """Poses of `objects` ((entry, its boxes or None) each) in one prepared frame: (poses by
         object then instance, ids without a pose, stage timings in ms summed over objects)."""
@@ -131,8 +141,14 @@ class SearchPolicy:
         return sorted(poses, key=lambda p: (p.object_id, p.instance)), not_found, timings
 
     def search(
-        self, scene: PreparedScene, scene_feats: SceneFeatures, objects: Sequence[tuple[ObjectEntry, list[Box] | None]],
-        max_instances: int, min_confidence: float, refine: bool, should_stop: Callable[[], bool] | None = None,
+        self,
+        scene: PreparedScene,
+        scene_feats: SceneFeatures,
+        objects: Sequence[tuple[ObjectEntry, list[Box] | None]],
+        max_instances: int,
+        min_confidence: float,
+        refine: bool,
+        should_stop: Callable[[], bool] | None = None,
     ) -> tuple[dict[int, list[Region]], dict[str, float]]:
         """Every object's searched regions ({id: regions}: its boxes in order, or its proposals
         by rank) and the stage timings; `solve` chooses among them."""
@@ -140,7 +156,9 @@ class SearchPolicy:
         request = _Request(scene, max_instances, min_confidence, {}, timings, should_stop)
         plans: list[Plan] = []
         for entry, boxes in objects:
-            request.searches[entry.id] = ObjectSearch(self.bundle, self.cfg, self.confidence_model, entry, self.cloud_features, refine, timings)
+            request.searches[entry.id] = ObjectSearch(
+                self.bundle, self.cfg, self.confidence_model, entry, self.cloud_features, refine, timings
+            )
             proposals = scene.proposals.get(entry.id) if scene.proposals is not None and boxes is None else None
             request.regions[entry.id] = self._first_regions(request, entry, boxes, scene_feats, proposals)
             if proposals is not None:
@@ -235,7 +253,13 @@ class SearchPolicy:
             return
         points_mm, _, pixels = scene.crop_source
         centres = fallback_centres(
-            points_mm, pixels, region.bbox, scene.K, diameter, self.cfg.fallback_ray_quantiles, self.cfg.fallback_depth_bands,
+            points_mm,
+            pixels,
+            region.bbox,
+            scene.K,
+            diameter,
+            self.cfg.fallback_ray_quantiles,
+            self.cfg.fallback_depth_bands,
         )
         poses = yield [_CropRequest(region.entry, region.bbox, c, "fallback") for c in centres]
         for pose in poses:

@@ -222,4 +222,3 @@ class LocalBackend:
                     parent.rmdir()
                 except OSError:  # not empty (or gone): the folders above are not empty either
                     break
-

@@ -70,8 +70,7 @@ def _cmd_list(store: ModelStore, args: argparse.Namespace) -> Any:
             versions = store.list_versions(name)
             records.append({"name": name, "versions": versions, "latest": versions[-1], "aliases": store.aliases(name)})
         rows = [
-            [r["name"], len(r["versions"]), r["latest"], ", ".join(f"{a}={v}" for a, v in r["aliases"].items()) or "-"]
-            for r in records
+            [r["name"], len(r["versions"]), r["latest"], ", ".join(f"{a}={v}" for a, v in r["aliases"].items()) or "-"] for r in records
         ]
         return records, format_table(["MODEL", "VERSIONS", "LATEST", "ALIASES"], rows) if rows else "(no models)"
     by_version = _aliases_by_version(store, args.name)
@@ -80,15 +79,25 @@ def _cmd_list(store: ModelStore, args: argparse.Namespace) -> Any:
         try:
             manifest = store.read_manifest(f"{args.name}@{version}")
             files = manifest["files"]
-            record = {"version": version, "created_at": manifest["created_at"], "files": len(files),
-                      "bytes": sum(f["size"] for f in files.values()), "error": None}
+            record = {
+                "version": version,
+                "created_at": manifest["created_at"],
+                "files": len(files),
+                "bytes": sum(f["size"] for f in files.values()),
+                "error": None,
+            }
         except ModelStoreError as exc:  # one bad version must not hide the others
             record = {"version": version, "created_at": None, "files": None, "bytes": None, "error": str(exc)}
         records.append({**record, "aliases": by_version.get(version, [])})
     rows = [
-        [r["version"], r["created_at"] or "?", "?" if r["files"] is None else r["files"],
-         "?" if r["bytes"] is None else format_bytes(r["bytes"]), ", ".join(r["aliases"]) or "-",
-         "" if r["error"] is None else "unreadable manifest"]
+        [
+            r["version"],
+            r["created_at"] or "?",
+            "?" if r["files"] is None else r["files"],
+            "?" if r["bytes"] is None else format_bytes(r["bytes"]),
+            ", ".join(r["aliases"]) or "-",
+            "" if r["error"] is None else "unreadable manifest",
+        ]
         for r in records
     ]
     table = format_table(["VERSION", "CREATED_AT", "FILES", "SIZE", "ALIASES", ""], rows)
@@ -99,11 +108,19 @@ def _cmd_show(store: ModelStore, args: argparse.Namespace) -> Any:
     resolved = store.resolve(args.ref)
     manifest = store.read_manifest(resolved)
     aliases = _aliases_by_version(store, resolved.name).get(resolved.version, [])
-    record = {"name": resolved.name, "version": resolved.version, "path": store.location(resolved),
-              "aliases": aliases, "manifest": manifest}
+    record = {
+        "name": resolved.name,
+        "version": resolved.version,
+        "path": store.location(resolved),
+        "aliases": aliases,
+        "manifest": manifest,
+    }
     summary = [
-        ["ref", resolved.ref], ["path", store.location(resolved)], ["aliases", ", ".join(aliases) or "-"],
-        ["created_at", manifest["created_at"]], ["format_version", manifest["format_version"]],
+        ["ref", resolved.ref],
+        ["path", store.location(resolved)],
+        ["aliases", ", ".join(aliases) or "-"],
+        ["created_at", manifest["created_at"]],
+        ["format_version", manifest["format_version"]],
     ]
     for key in ("command", "code_revision", "seed"):
         if key in manifest:
@@ -111,8 +128,7 @@ def _cmd_show(store: ModelStore, args: argparse.Namespace) -> Any:
     metrics = manifest.get("metrics")
     if isinstance(metrics, dict):
         summary += [[f"metrics.{k}", v] for k, v in sorted(metrics.items()) if not isinstance(v, (dict, list))]
-    shown = {"created_at", "format_version", "command", "code_revision", "seed", "metrics", "files",
-             "name", "version", "manifest_sha256"}
+    shown = {"created_at", "format_version", "command", "code_revision", "seed", "metrics", "files", "name", "version", "manifest_sha256"}
     other = sorted(set(manifest) - shown)
     if other:
         summary.append(["other keys", ", ".join(other) + " (see --json)"])
@@ -179,8 +195,12 @@ def _cmd_copy(store: ModelStore, args: argparse.Namespace) -> Any:
         create()
     report = copy_store(src, dst, args.model, args.ref)
     rows = [
-        [name, ", ".join(map(str, report.copied[name])) or "-", ", ".join(map(str, report.skipped[name])) or "-",
-         ", ".join(f"{a}={v}" for a, v in report.aliases[name].items()) or "-"]
+        [
+            name,
+            ", ".join(map(str, report.copied[name])) or "-",
+            ", ".join(map(str, report.skipped[name])) or "-",
+            ", ".join(f"{a}={v}" for a, v in report.aliases[name].items()) or "-",
+        ]
         for name in report.copied
     ]
     text = format_table(["MODEL", "COPIED", "ALREADY THERE", "ALIASES"], rows) if rows else "(no models)"
@@ -190,7 +210,9 @@ def _cmd_copy(store: ModelStore, args: argparse.Namespace) -> Any:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser; ``--root`` and ``--json`` work before or after the command."""
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--root", default=argparse.SUPPRESS, help="store folder or s3://bucket/prefix (default: $POSE_MODEL_STORE or the bundled store)")
+    common.add_argument(
+        "--root", default=argparse.SUPPRESS, help="store folder or s3://bucket/prefix (default: $POSE_MODEL_STORE or the bundled store)"
+    )
     common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print one JSON document")
     parser = argparse.ArgumentParser(prog="python -m model_store", description=__doc__.split("\n")[0], parents=[common])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -219,8 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("gc", _cmd_gc, "remove old versions of NAME that no alias points at")
     p.add_argument("name", metavar="NAME")
     p.add_argument("--keep", type=int, required=True, metavar="N", help="newest versions to keep (>= 1)")
-    p.add_argument("--stale-tmp-hours", type=float, default=1.0, metavar="H",
-                   help="delete unfinished publishes older than H hours (default 1)")
+    p.add_argument(
+        "--stale-tmp-hours", type=float, default=1.0, metavar="H", help="delete unfinished publishes older than H hours (default 1)"
+    )
     p = add("copy", _cmd_copy, "copy every version and alias from SRC_ROOT to DST_ROOT (numbers kept)")
     p.add_argument("src", metavar="SRC_ROOT", help="folder or s3://bucket/prefix")
     p.add_argument("dst", metavar="DST_ROOT", help="folder or s3://bucket/prefix")

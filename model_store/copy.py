@@ -68,4 +68,3 @@ def copy_store(src: ModelStore, dst: ModelStore, models: list[str] | None = None
             if current.get(alias) != version:
                 dst.promote(name, version, alias, verify=False)  # every file was verified as it was read
     return report
-

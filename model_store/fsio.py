@@ -133,10 +133,7 @@ def locked(lock_path: Path, timeout_s: float) -> Iterator[None]:
                     break
                 except BlockingIOError:
                     if time.monotonic() >= deadline:
-                        raise LockTimeout(
-                            f"could not lock {lock_path} within {timeout_s:g} s "
-                            "(another process holds it)"
-                        ) from None
+                        raise LockTimeout(f"could not lock {lock_path} within {timeout_s:g} s (another process holds it)") from None
                     time.sleep(delay)
                     delay = min(delay * 2, 0.05)
             try:

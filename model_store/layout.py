@@ -1,11 +1,11 @@
 """Where things live under a store root, and the small records describing them.
 
-    <root>/<model>/versions/<n>/manifest.json    n = 1, 2, 3, ...; read-only once published
-    <root>/<model>/versions/<n>/<file>           e.g. scene_net.safetensors, objects.json
-    <root>/<model>/aliases.json                  {"counter": 7, "aliases": {"production": 3}}
-    <root>/<model>/.lock                         flock'ed by writers (publish, promote, gc)
-    <root>/<model>/.tmp-<uuid>/                  a publish in progress (or crashed): ignored
-    <root>/<model>/.trash-<uuid>/                a version gc is deleting: ignored
+<root>/<model>/versions/<n>/manifest.json    n = 1, 2, 3, ...; read-only once published
+<root>/<model>/versions/<n>/<file>           e.g. scene_net.safetensors, objects.json
+<root>/<model>/aliases.json                  {"counter": 7, "aliases": {"production": 3}}
+<root>/<model>/.lock                         flock'ed by writers (publish, promote, gc)
+<root>/<model>/.tmp-<uuid>/                  a publish in progress (or crashed): ignored
+<root>/<model>/.trash-<uuid>/                a version gc is deleting: ignored
 """
 
 from __future__ import annotations
@@ -73,9 +73,7 @@ def version_numbers(versions_dir: Path, dirs_only: bool = True) -> list[int]:
         entries = list(os.scandir(versions_dir))
     except FileNotFoundError:
         return []
-    return sorted(
-        int(e.name) for e in entries if is_version_dir_name(e.name) and (not dirs_only or e.is_dir())
-    )
+    return sorted(int(e.name) for e in entries if is_version_dir_name(e.name) and (not dirs_only or e.is_dir()))
 
 
 def read_aliases(name: str, model_dir: Path) -> tuple[int, dict[str, int]]:
@@ -92,10 +90,6 @@ def read_aliases(name: str, model_dir: Path) -> tuple[int, dict[str, int]]:
         raise Corrupt(name, {ALIASES_NAME: f"not valid JSON ({exc})"}) from None
     counter = doc.get("counter") if isinstance(doc, dict) else None
     aliases = doc.get("aliases") if isinstance(doc, dict) else None
-    if (
-        type(counter) is not int
-        or not isinstance(aliases, dict)
-        or not all(type(v) is int for v in aliases.values())
-    ):
+    if type(counter) is not int or not isinstance(aliases, dict) or not all(type(v) is int for v in aliases.values()):
         raise Corrupt(name, {ALIASES_NAME: "expected {'counter': int, 'aliases': {alias: version}}"})
     return counter, aliases

@@ -112,10 +112,7 @@ def parse_manifest(data: bytes, ref: str, name: str, version: int) -> dict[str, 
     if canonical_json(manifest) != data:
         raise corrupt("not in canonical form (edited after publishing)")
     if manifest.get("name") != name or manifest.get("version") != version:
-        raise corrupt(
-            f"describes {manifest.get('name')!r}@{manifest.get('version')!r}, "
-            f"but lies in the folder of {name}@{version}"
-        )
+        raise corrupt(f"describes {manifest.get('name')!r}@{manifest.get('version')!r}, but lies in the folder of {name}@{version}")
     files = manifest.get("files")
     if not isinstance(files, dict):
         raise corrupt("'files' is not a table")

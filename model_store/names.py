@@ -28,8 +28,7 @@ def check_model_name(name: str) -> str:
     """
     if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or ".." in name:
         raise InvalidRef(
-            f"invalid model name {name!r}: use 1-128 characters from [A-Za-z0-9_.-], "
-            "starting with a letter, digit or '_', without '..'"
+            f"invalid model name {name!r}: use 1-128 characters from [A-Za-z0-9_.-], starting with a letter, digit or '_', without '..'"
         )
     return name
 
@@ -41,10 +40,7 @@ def check_alias(alias: str) -> str:
     ``[A-Za-z0-9_.-]`` and is not the implicit ``latest``.
     """
     if not isinstance(alias, str) or not _ALIAS_RE.fullmatch(alias) or ".." in alias:
-        raise InvalidRef(
-            f"invalid alias {alias!r}: use 1-64 characters from [A-Za-z0-9_.-], "
-            "starting with a letter, without '..'"
-        )
+        raise InvalidRef(f"invalid alias {alias!r}: use 1-64 characters from [A-Za-z0-9_.-], starting with a letter, without '..'")
     if alias == LATEST:
         raise InvalidRef(f"alias {LATEST!r} is implicit (the highest version) and cannot be set")
     return alias

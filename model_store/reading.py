@@ -76,9 +76,7 @@ class VersionReader:
         except ValueError as exc:
             raise Corrupt(resolved.ref, {filename: f"not valid JSON ({exc})"}) from None
 
-    def load_tensors(
-        self, ref: Ref, filename: str, device: str | torch.device = "cpu", *, verify: bool = True
-    ) -> dict[str, torch.Tensor]:
+    def load_tensors(self, ref: Ref, filename: str, device: str | torch.device = "cpu", *, verify: bool = True) -> dict[str, torch.Tensor]:
         """Load a safetensors file of a version: tensor name -> tensor on `device`.
 
         Nothing is unpickled. With `verify` (default) the file's bytes are checked against

@@ -150,15 +150,16 @@ class S3Backend:
         folder = self._folder(prefix)
         names: set[str] = set()
         for page in self._pages(folder, Delimiter="/"):
-            names.update(p["Prefix"][len(folder):].rstrip("/") for p in page.get("CommonPrefixes", []))
-            names.update(o["Key"][len(folder):] for o in page.get("Contents", []))
+            names.update(p["Prefix"][len(folder) :].rstrip("/") for p in page.get("CommonPrefixes", []))
+            names.update(o["Key"][len(folder) :] for o in page.get("Contents", []))
         return sorted(n for n in names if n)
 
     def list_keys(self, prefix: str) -> list[KeyInfo]:
         strip = len(self.prefix) + 1 if self.prefix else 0
         found = [
             KeyInfo(obj["Key"][strip:], int(obj["Size"]), obj["LastModified"].timestamp())
-            for page in self._pages(self._folder(prefix)) for obj in page.get("Contents", [])
+            for page in self._pages(self._folder(prefix))
+            for obj in page.get("Contents", [])
         ]
         return sorted(found, key=lambda k: k.key)
 
@@ -172,5 +173,5 @@ class S3Backend:
     def delete(self, keys: list[str]) -> None:
         full = [self._key(k) for k in keys]
         for start in range(0, len(full), 1000):  # DeleteObjects takes at most 1000 keys
-            batch = [{"Key": k} for k in full[start:start + 1000]]
+            batch = [{"Key": k} for k in full[start : start + 1000]]
             self._call("delete_objects", keys[start], Bucket=self.bucket, Delete={"Objects": batch, "Quiet": True})

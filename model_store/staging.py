@@ -93,9 +93,7 @@ def clean_leftovers(model_dir: Path, stale_tmp_s: float, skip: frozenset[Path] =
         path = Path(entry.path)
         if path in skip:
             continue
-        if entry.name.startswith(TRASH_PREFIX) or (
-            entry.name.startswith(TMP_PREFIX) and _age_s(path, now) > stale_tmp_s
-        ):
+        if entry.name.startswith(TRASH_PREFIX) or (entry.name.startswith(TMP_PREFIX) and _age_s(path, now) > stale_tmp_s):
             fsio.remove_tree(path)
         elif entry.name.startswith(f".{ALIASES_NAME}.tmp-") and _age_s(path, now) > stale_tmp_s:
             with contextlib.suppress(FileNotFoundError):

@@ -51,7 +51,8 @@ class AdminGuard:
         """
         if self.token is None:
             raise ApiError(
-                403, "admin_disabled",
+                403,
+                "admin_disabled",
                 "admin endpoints are off: start the service with POSE_ADMIN_TOKEN or POSE_ADMIN_TOKEN_FILE to enable them",
             )
         origin = request.headers.get("origin")
@@ -64,6 +65,8 @@ class AdminGuard:
         # compare_digest on bytes: constant time in the token's content (only its length leaks).
         if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode("utf-8", "replace"), self.token):
             raise ApiError(
-                401, "unauthorized", "admin endpoints need the header Authorization: Bearer <POSE_ADMIN_TOKEN>",
+                401,
+                "unauthorized",
+                "admin endpoints need the header Authorization: Bearer <POSE_ADMIN_TOKEN>",
                 {"WWW-Authenticate": 'Bearer realm="pose-admin"'},
             )

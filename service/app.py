@@ -239,9 +239,7 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             raise ApiError(404, "unknown_object", str(exc.args[0])) from None
         points = entry.points_mm.detach().cpu().numpy()
         index = np.unique(np.linspace(0, len(points) - 1, min(max_points, len(points))).astype(np.int64))
-        return ObjectPoints(
-            id=entry.id, name=entry.name, diameter_mm=entry.diameter_mm, points_mm=np.round(points[index], 2).tolist()
-        )
+        return ObjectPoints(id=entry.id, name=entry.name, diameter_mm=entry.diameter_mm, points_mm=np.round(points[index], 2).tolist())
 
     @app.post("/v1/reload", response_model=ReloadResponse, responses=ADMIN_ERRORS, tags=["model"])
     async def reload(request: Request) -> ReloadResponse:
@@ -250,13 +248,15 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
         admin.check(request)
         outcome = await reloader.check(force=True)
         model = engine.model
-        return ReloadResponse(
-            result=outcome.result, message=outcome.message, model=_model_ref(model) if model is not None else None
-        )
+        return ReloadResponse(result=outcome.result, message=outcome.message, model=_model_ref(model) if model is not None else None)
 
     @app.post(
-        "/estimate", response_model=EstimateResponse, response_model_exclude_none=True, responses=ERRORS,
-        openapi_extra=ESTIMATE_BODY, tags=["poses"],
+        "/estimate",
+        response_model=EstimateResponse,
+        response_model_exclude_none=True,
+        responses=ERRORS,
+        openapi_extra=ESTIMATE_BODY,
+        tags=["poses"],
     )
     async def estimate(request: Request) -> EstimateResponse:
         """Poses of the requested objects in one RGB-D frame (multipart/form-data, see API.md)."""
@@ -346,4 +346,3 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
         model_version=lambda: engine.model.version if engine.model is not None else None,
     )
     return app
-

@@ -124,7 +124,10 @@ def _raise_for_error(response: httpx.Response) -> None:
         code, message = "http_error", response.text[:200]
     retry = response.headers.get("retry-after")
     raise PoseServiceError(
-        response.status_code, code, message, response.headers.get("x-request-id"),
+        response.status_code,
+        code,
+        message,
+        response.headers.get("x-request-id"),
         float(retry) if retry and retry.replace(".", "", 1).isdigit() else None,
     )
 
@@ -138,8 +141,14 @@ def _retry_delay(exc: PoseServiceError, attempt: int, max_wait_s: float) -> floa
 class PoseClient:
     """Blocking client. `retries` re-sends a 503 answer after its Retry-After (capped)."""
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", timeout_s: float = 60.0, retries: int = 0,
-                 max_retry_wait_s: float = 5.0, http: httpx.Client | None = None) -> None:
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        timeout_s: float = 60.0,
+        retries: int = 0,
+        max_retry_wait_s: float = 5.0,
+        http: httpx.Client | None = None,
+    ) -> None:
         self._http = http or httpx.Client(base_url=url, timeout=timeout_s)
         self.retries, self.max_retry_wait_s = retries, max_retry_wait_s
 
@@ -157,8 +166,9 @@ class PoseClient:
         _raise_for_error(response)
         return response.json()
 
-    def estimate(self, rgb: ImageInput, depth: ImageInput, K: IntrinsicsInput, *, request_id: str | None = None,
-                 **options: Any) -> EstimateResponse:
+    def estimate(
+        self, rgb: ImageInput, depth: ImageInput, K: IntrinsicsInput, *, request_id: str | None = None, **options: Any
+    ) -> EstimateResponse:
         """POST /estimate; options: depth_scale, objects, detections, max_instances, min_confidence, refine."""
         files = encode_request(rgb, depth, K, **options)
         headers = {"X-Request-ID": request_id} if request_id else None
@@ -212,8 +222,14 @@ def _admin_headers(admin_token: str | None) -> dict[str, str]:
 class AsyncPoseClient:
     """The asyncio twin of `PoseClient`."""
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", timeout_s: float = 60.0, retries: int = 0,
-                 max_retry_wait_s: float = 5.0, http: httpx.AsyncClient | None = None) -> None:
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        timeout_s: float = 60.0,
+        retries: int = 0,
+        max_retry_wait_s: float = 5.0,
+        http: httpx.AsyncClient | None = None,
+    ) -> None:
         self._http = http or httpx.AsyncClient(base_url=url, timeout=timeout_s)
         self.retries, self.max_retry_wait_s = retries, max_retry_wait_s
 
@@ -231,8 +247,9 @@ class AsyncPoseClient:
         _raise_for_error(response)
         return response.json()
 
-    async def estimate(self, rgb: ImageInput, depth: ImageInput, K: IntrinsicsInput, *, request_id: str | None = None,
-                       **options: Any) -> EstimateResponse:
+    async def estimate(
+        self, rgb: ImageInput, depth: ImageInput, K: IntrinsicsInput, *, request_id: str | None = None, **options: Any
+    ) -> EstimateResponse:
         files = await asyncio.to_thread(encode_request, rgb, depth, K, **options)
         headers = {"X-Request-ID": request_id} if request_id else None
         for attempt in range(self.retries + 1):

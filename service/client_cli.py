@@ -32,11 +32,20 @@ def format_poses(result: EstimateResponse) -> str:
         angle = float(np.linalg.norm(rvec))
         axis = rvec.ravel() / angle if angle > 1e-9 else np.array([0.0, 0.0, 1.0])
         tx, ty, tz = pose.translation()
-        rows.append([
-            str(pose.object_id), pose.object_name, str(pose.instance), f"{pose.confidence:.3f}", str(pose.inliers),
-            f"{tx:.1f}", f"{ty:.1f}", f"{tz:.1f}", f"{np.degrees(angle):.1f}",
-            "[" + ", ".join(f"{a:+.2f}" for a in axis) + "]",
-        ])
+        rows.append(
+            [
+                str(pose.object_id),
+                pose.object_name,
+                str(pose.instance),
+                f"{pose.confidence:.3f}",
+                str(pose.inliers),
+                f"{tx:.1f}",
+                f"{ty:.1f}",
+                f"{tz:.1f}",
+                f"{np.degrees(angle):.1f}",
+                "[" + ", ".join(f"{a:+.2f}" for a in axis) + "]",
+            ]
+        )
     header = ["id", "name", "inst", "conf", "inliers", "tx_mm", "ty_mm", "tz_mm", "rot_deg", "axis"]
     lines = [f"model {result.model.name}@{result.model.version}, image {result.image.width}x{result.image.height}"]
     lines.append(_table(header, rows) if rows else "no poses")
@@ -61,9 +70,15 @@ def _detections_arg(text: str | None) -> list[dict] | None:
 
 def _estimate(client: PoseClient, args: argparse.Namespace) -> int:
     result = client.estimate(
-        args.rgb, args.depth, args.intrinsics, depth_scale=args.depth_scale, objects=_objects_arg(args.objects),
-        detections=_detections_arg(args.detections), max_instances=args.max_instances,
-        min_confidence=args.min_confidence, refine=args.refine or None,
+        args.rgb,
+        args.depth,
+        args.intrinsics,
+        depth_scale=args.depth_scale,
+        objects=_objects_arg(args.objects),
+        detections=_detections_arg(args.detections),
+        max_instances=args.max_instances,
+        min_confidence=args.min_confidence,
+        refine=args.refine or None,
     )
     print(result.model_dump_json(indent=1) if args.json else format_poses(result))
     if args.overlay:
@@ -110,8 +125,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return _estimate(client, args)
             if args.command == "objects":
                 objs = client.objects().objects
-                print(_table(["id", "name", "diameter_mm", "symmetric", "points"],
-                             [[str(o.id), o.name, f"{o.diameter_mm:.1f}", str(o.symmetric), str(o.num_points)] for o in objs]))
+                print(
+                    _table(
+                        ["id", "name", "diameter_mm", "symmetric", "points"],
+                        [[str(o.id), o.name, f"{o.diameter_mm:.1f}", str(o.symmetric), str(o.num_points)] for o in objs],
+                    )
+                )
                 return 0
             if args.command == "model":
                 print(client.model().model_dump_json(indent=1))

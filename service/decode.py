@@ -120,7 +120,8 @@ def parse_intrinsics(part: FormPart) -> np.ndarray:
     fx, fy, cx, cy = matrix[0, 0], matrix[1, 1], matrix[0, 2], matrix[1, 2]
     if not (MIN_FOCAL_PX <= fx <= MAX_FOCAL_PX and MIN_FOCAL_PX <= fy <= MAX_FOCAL_PX):
         raise ApiError(
-            400, "invalid_intrinsics",
+            400,
+            "invalid_intrinsics",
             f"focal lengths must be in [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] pixels, got fx={fx}, fy={fy}",
         )
     if abs(cx) > MAX_CENTRE_PX or abs(cy) > MAX_CENTRE_PX:
@@ -196,7 +197,7 @@ def _shown(item: Any) -> str:
 def parse_objects(part: FormPart, catalogue_size: int | None = None) -> list[ObjectRef]:
     """A JSON list of object ids or names (a single id or name is accepted too), de-duplicated
     in request order (a dict: linear time), at most `catalogue_size` distinct ones."""
-    value = _json(part, "invalid_objects", "a list of object ids or names, e.g. [1, 5, \"can\"]")
+    value = _json(part, "invalid_objects", 'a list of object ids or names, e.g. [1, 5, "can"]')
     items = value if isinstance(value, list) else [value]
     if not items:
         raise ApiError(400, "invalid_objects", "objects is an empty list; leave the part out to look for every object")
@@ -207,15 +208,13 @@ def parse_objects(part: FormPart, catalogue_size: int | None = None) -> list[Obj
         ref = _object_ref(item)
         if ref is None:
             raise ApiError(
-                400, "invalid_objects",
-                f"objects must hold object ids (integers up to {MAX_ID}) or names (up to {MAX_NAME_CHARS} characters), "
-                f"got {_shown(item)}",
+                400,
+                "invalid_objects",
+                f"objects must hold object ids (integers up to {MAX_ID}) or names (up to {MAX_NAME_CHARS} characters), got {_shown(item)}",
             )
         refs[ref] = None
     if catalogue_size is not None and len(refs) > catalogue_size:
-        raise ApiError(
-            400, "invalid_objects", f"objects names {len(refs)} distinct objects but the model knows only {catalogue_size}"
-        )
+        raise ApiError(400, "invalid_objects", f"objects names {len(refs)} distinct objects but the model knows only {catalogue_size}")
     return list(refs)
 
 
@@ -342,8 +341,6 @@ def resolve_objects(bundle: ModelBundle, refs: list[ObjectRef] | None) -> list[i
     return sorted({_lookup(bundle, ref, "objects") for ref in refs})
 
 
-def resolve_detections(
-    bundle: ModelBundle, detections: list[tuple[ObjectRef, tuple[float, float, float, float]]]
-) -> list[Detection]:
+def resolve_detections(bundle: ModelBundle, detections: list[tuple[ObjectRef, tuple[float, float, float, float]]]) -> list[Detection]:
     """Detection priors with object ids resolved against the catalogue (400 unknown_object)."""
     return [Detection(object_id=_lookup(bundle, ref, "detections"), bbox=bbox) for ref, bbox in detections]

@@ -326,7 +326,6 @@ class Engine:
             job.future.set_result(EstimateOutcome(job.model, poses, sorted(not_found), timings))
 
 
-
 def _unless_cancelled(cancel: threading.Event, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
     """`fn(*args, **kwargs)` unless `cancel` was set while the call waited for a thread."""
     if cancel.is_set():

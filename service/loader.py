@@ -127,8 +127,12 @@ def load_model(
     log.info(
         "model loaded",
         extra=log_fields(
-            model=bundle.name, version=bundle.version, device=str(device), objects=len(bundle.objects),
-            load_ms=round(load_ms, 1), warmup_ms=round(warmup_ms, 1),
+            model=bundle.name,
+            version=bundle.version,
+            device=str(device),
+            objects=len(bundle.objects),
+            load_ms=round(load_ms, 1),
+            warmup_ms=round(warmup_ms, 1),
         ),
     )
     return LoadedModel(

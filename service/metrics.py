@@ -58,8 +58,10 @@ class ServiceMetrics:
         self.rejected = Counter("pose_rejected_requests_total", "Estimate requests refused with 503", ["reason"], registry=reg)
         self.ready = Gauge("pose_ready", "1 when a model is loaded and warmed up", registry=reg)
         self.model_load_seconds = Histogram(
-            "pose_model_load_seconds", "Resolve + verify + load + warm-up time of a model version",
-            buckets=(0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120), registry=reg,
+            "pose_model_load_seconds",
+            "Resolve + verify + load + warm-up time of a model version",
+            buckets=(0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120),
+            registry=reg,
         )
 
         for stage in STAGES:

@@ -87,9 +87,7 @@ def _reuse(cache: ModelStore, name: str, version: int, manifest: dict) -> Resolv
     return None
 
 
-def localize(
-    store: ModelStore, resolved: ResolvedVersion, cache_dir: Path | None = None
-) -> tuple[ModelStore, ResolvedVersion]:
+def localize(store: ModelStore, resolved: ResolvedVersion, cache_dir: Path | None = None) -> tuple[ModelStore, ResolvedVersion]:
     """The store and version to load `resolved` from: itself when local, else a verified local copy.
 
     Raises:
@@ -126,8 +124,13 @@ def localize(
         cached = cache.resolve(f"{name}@{version}")
         log.info(
             "model version cached",
-            extra=log_fields(version=resolved.ref, store=str(store.root), cache=str(cache.root),
-                             downloaded_bytes=downloaded, ms=round((time.perf_counter() - start) * 1e3, 1)),
+            extra=log_fields(
+                version=resolved.ref,
+                store=str(store.root),
+                cache=str(cache.root),
+                downloaded_bytes=downloaded,
+                ms=round((time.perf_counter() - start) * 1e3, 1),
+            ),
         )
     cache.promote(name, version, SERVED_ALIAS, verify=False)  # verified by _reuse or just written
     cache.gc(name, keep=KEEP)

@@ -146,7 +146,5 @@ async def timed_chunks(chunks: AsyncIterator[bytes], chunk_timeout_s: float, tot
         except asyncio.TimeoutError:
             whole = loop.time() >= deadline
             why = f"took over {total_timeout_s:g} s in all" if whole else f"sent nothing for {chunk_timeout_s:g} s"
-            raise ApiError(
-                408, "body_timeout", f"the request body {why}; send it faster or smaller", {"Connection": "close"}
-            ) from None
+            raise ApiError(408, "body_timeout", f"the request body {why}; send it faster or smaller", {"Connection": "close"}) from None
         yield chunk

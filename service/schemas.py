@@ -77,7 +77,9 @@ class Timings(BaseModel):
     recentre: float | None = Field(None, description="extension: re-centred crops' cut and network pass, when the model recentres")
     fallback: float | None = Field(None, description="extension: fallback crops' cut and network pass, when the model falls back")
     proposals: float | None = Field(None, description="extension: ranking each object's proposals, when the request has no detections")
-    proposal_crops: float | None = Field(None, description="extension: later-ranked proposal crops' cut and network pass, when the request has no detections")
+    proposal_crops: float | None = Field(
+        None, description="extension: later-ranked proposal crops' cut and network pass, when the request has no detections"
+    )
     queue: float | None = Field(None, description="extension: wait for a network pass")
     batch_size: int | None = Field(None, description="extension: frames in this request's network pass")
 

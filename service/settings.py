@@ -42,9 +42,7 @@ class Settings(BaseSettings):
         None, description="model store root; default: model_store.default_root() (POSE_MODEL_STORE or the bundled store)"
     )
     model: str = Field("lmo@production", description="model reference NAME@REF (alias, version number or latest)")
-    model_fallback_latest: bool = Field(
-        True, description="when the alias in --model does not exist (yet), serve NAME@latest until it does"
-    )
+    model_fallback_latest: bool = Field(True, description="when the alias in --model does not exist (yet), serve NAME@latest until it does")
     device: str = Field("auto", description="auto (cuda when available), cpu, cuda or cuda:N")
     warmup: bool = Field(True, description="run one synthetic frame through a model before serving it")
 
@@ -66,14 +64,10 @@ class Settings(BaseSettings):
     body_chunk_timeout_s: float = Field(10.0, gt=0, description="longest wait for the next chunk of a request body; 408 past it")
     upload_timeout_s: float = Field(60.0, gt=0, description="longest time to receive a whole request body; 408 past it")
     max_batch: int = Field(4, ge=1, description="frames sent through the scene network in one pass")
-    batch_wait_ms: float = Field(
-        2.0, ge=0, description="how long the batcher waits for more frames after the first one"
-    )
+    batch_wait_ms: float = Field(2.0, ge=0, description="how long the batcher waits for more frames after the first one")
     request_timeout_s: float = Field(30.0, gt=0, description="per-request deadline; 503 request_timeout past it")
     max_instances: int = Field(10, ge=1, description="upper bound of the max_instances request part")
-    retry_after_s: int = Field(
-        2, ge=0, description="smallest Retry-After (seconds) of 503 overloaded answers; more when the queue is long"
-    )
+    retry_after_s: int = Field(2, ge=0, description="smallest Retry-After (seconds) of 503 overloaded answers; more when the queue is long")
     max_retry_after_s: int = Field(60, ge=0, description="largest Retry-After (seconds) of 503 overloaded answers")
     solve_workers: int = Field(2, ge=1, description="threads that decode, preprocess and solve requests")
     cpu_threads: int | None = Field(None, ge=1, description="torch intra-op threads (default: torch's choice)")
@@ -82,7 +76,9 @@ class Settings(BaseSettings):
     max_connections: int = Field(256, ge=1, description="open connections + in-flight requests (uvicorn limit_concurrency); 503 above")
     keep_alive_s: float = Field(5.0, gt=0, description="idle keep-alive connections are closed after this long")
     header_timeout_s: float = Field(
-        10.0, gt=0, description="connections that have not sent complete request headers this long after connecting or their last answer are closed"
+        10.0,
+        gt=0,
+        description="connections that have not sent complete request headers this long after connecting or their last answer are closed",
     )
     max_header_bytes: int = Field(16384, ge=1024, description="largest request line + headers (h11); 431 / closed above")
 

@@ -59,8 +59,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             raise pytest.UsageError(f"{item.nodeid}: needs exactly one tier marker of {TIERS}, has {tiers}")
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 30.0, what: str = "condition",
-               poll_s: float = 0.05) -> None:
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 30.0, what: str = "condition", poll_s: float = 0.05) -> None:
     """Return as soon as `predicate()` is true; fail naming `what` after `timeout_s` seconds.
     Tests wait for the state they need instead of sleeping a guessed time."""
     deadline = time.monotonic() + timeout_s
@@ -75,10 +74,17 @@ def wait_until_fixture() -> Callable[..., None]:
     """`wait_until(predicate, timeout_s=30, what="...")`, as a fixture for test modules."""
     return wait_until
 
+
 # The tiny test network: 2 x 75k parameters, a 20 ms CPU pass on a 3,000-voxel scene.
 TINY_UNET = dict(
-    arch="custom", block="basic", layers=(1,) * 8, planes=(8, 16, 16, 16, 16, 16, 16, 16),
-    init_dim=8, in_channels=3, out_channels=16, first_kernel=3,
+    arch="custom",
+    block="basic",
+    layers=(1,) * 8,
+    planes=(8, 16, 16, 16, 16, 16, 16, 16),
+    init_dim=8,
+    in_channels=3,
+    out_channels=16,
+    first_kernel=3,
 )
 TINY_PREPROCESS = dict(voxel_mm=6.0, scene_points=3000, object_points=256)
 TEST_ESTIMATOR_SEED = 0
@@ -158,10 +164,15 @@ def _memorised_objects(estimator, catalogue, frames, fallback) -> list:
         _, nearest = cKDTree(obj.vertices).query(points)
         entries.append(
             ObjectEntry(
-                id=entry.id, name=entry.name, diameter_mm=entry.diameter_mm, symmetric=entry.symmetric,
-                points_mm=torch.from_numpy(points.astype(np.float32)), colors=torch.from_numpy(colors.astype(np.float32)),
+                id=entry.id,
+                name=entry.name,
+                diameter_mm=entry.diameter_mm,
+                symmetric=entry.symmetric,
+                points_mm=torch.from_numpy(points.astype(np.float32)),
+                colors=torch.from_numpy(colors.astype(np.float32)),
                 normals=torch.from_numpy(np.asarray(obj.vertex_normals[nearest], np.float32)),
-                features=torch.from_numpy(features.astype(np.float32)), symmetries_discrete=entry.symmetries_discrete,
+                features=torch.from_numpy(features.astype(np.float32)),
+                symmetries_discrete=entry.symmetries_discrete,
             )
         )
     return entries
@@ -220,8 +231,11 @@ def _publish_tiny(store_root: Path, catalogue, frames, seed: int, promote: str |
     }
     files = bundle_files(scene_net, object_net, build_object_cache(object_net, catalogue, preprocess, seed=seed))
     bundle = load_bundle(
-        {**manifest, "name": "lmo", "version": "candidate"}, load(files["scene_net.safetensors"]),
-        load(files["objects.safetensors"]), json.loads(files["objects.json"]), "cpu",
+        {**manifest, "name": "lmo", "version": "candidate"},
+        load(files["scene_net.safetensors"]),
+        load(files["objects.safetensors"]),
+        json.loads(files["objects.json"]),
+        "cpu",
     )
     # The service's estimator must prepare frames exactly like this one: same seed, same preprocessing.
     estimator = PoseEstimator(bundle, EstimatorConfig(seed=TEST_ESTIMATOR_SEED))
@@ -261,13 +275,21 @@ def _render(catalogue, count: int, seed: int) -> list[RenderedFrame]:
     for scene_id in range(count):
         (frame,) = render_scene(catalogue, cfg, seed, scene_id, nthreads=1)
         instances = [
-            {"obj_id": int(i.obj_id), "R": np.asarray(i.R_m2c), "t": np.asarray(i.t_m2c), "visib_fract": float(i.visib_fract),
-             "bbox_visib": list(i.bbox_visib), "mask_visib": np.asarray(i.mask_visib, bool)}
+            {
+                "obj_id": int(i.obj_id),
+                "R": np.asarray(i.R_m2c),
+                "t": np.asarray(i.t_m2c),
+                "visib_fract": float(i.visib_fract),
+                "bbox_visib": list(i.bbox_visib),
+                "mask_visib": np.asarray(i.mask_visib, bool),
+            }
             for i in frame.instances
         ]
         frames.append(
             RenderedFrame(
-                rgb=frame.rgb, depth=frame.depth_mm, K=np.asarray(frame.K, np.float64),
+                rgb=frame.rgb,
+                depth=frame.depth_mm,
+                K=np.asarray(frame.K, np.float64),
                 rgb_png=cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes(),
                 depth_png=cv2.imencode(".png", frame.depth_mm)[1].tobytes(),
                 instances=instances,
@@ -288,8 +310,7 @@ def one_frame_split(tmp_path_factory) -> Path:
     from training.synth.writer import render_split
 
     out = tmp_path_factory.mktemp("one_frame") / "split"
-    render_split(LMO_MODELS, out, scenes=1, seed=4243, cfg=SynthConfig.model_validate({"frames_per_scene": 1}),
-                 workers=1, progress=False)
+    render_split(LMO_MODELS, out, scenes=1, seed=4243, cfg=SynthConfig.model_validate({"frames_per_scene": 1}), workers=1, progress=False)
     return out
 
 
@@ -314,9 +335,7 @@ class LiveServer:
 
         text = httpx.get(f"{self.url}/metrics", timeout=10).text
         return {
-            (s.name, tuple(sorted(s.labels.items()))): s.value
-            for family in text_string_to_metric_families(text)
-            for s in family.samples
+            (s.name, tuple(sorted(s.labels.items()))): s.value for family in text_string_to_metric_families(text) for s in family.samples
         }
 
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float = 30.0, what: str = "condition") -> None:
@@ -329,7 +348,12 @@ class LiveServer:
 
 
 TEST_SETTINGS: dict[str, Any] = dict(
-    device="cpu", reload_poll_s=0.2, solve_workers=2, log_level="warning", shutdown_grace_s=5, cpu_threads=1,
+    device="cpu",
+    reload_poll_s=0.2,
+    solve_workers=2,
+    log_level="warning",
+    shutdown_grace_s=5,
+    cpu_threads=1,
 )
 
 
@@ -428,8 +452,16 @@ def compare_poses_to_ground_truth(poses: list[dict[str, Any]], frame: RenderedFr
         threshold = 0.1 * float(obj.diameter_mm)
         add, adds, error = best if best is not None else (float("inf"),) * 3
         rows.append(
-            {"object_id": obj.id, "instance": int(pose.get("instance", 0)), "add_mm": add, "adds_mm": adds,
-             "error_mm": error, "threshold_mm": threshold, "success": error < threshold, "matched": best is not None}
+            {
+                "object_id": obj.id,
+                "instance": int(pose.get("instance", 0)),
+                "add_mm": add,
+                "adds_mm": adds,
+                "error_mm": error,
+                "threshold_mm": threshold,
+                "success": error < threshold,
+                "matched": best is not None,
+            }
         )
     return rows
 

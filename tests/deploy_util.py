@@ -30,13 +30,9 @@ __all__ = [
 HISTOGRAM_SUFFIXES = ("_bucket", "_sum", "_count")
 
 # Words of PromQL that are not metric names (keywords are case-insensitive in PromQL).
-_KEYWORDS = frozenset(
-    "and or unless bool offset atan2 by without on ignoring group_left group_right inf nan".split()
-)
+_KEYWORDS = frozenset("and or unless bool offset atan2 by without on ignoring group_left group_right inf nan".split())
 _GROUPING = frozenset("by without on ignoring group_left group_right".split())
-_AGGREGATIONS = frozenset(
-    "sum min max avg group stddev stdvar count count_values bottomk topk quantile limitk limit_ratio".split()
-)
+_AGGREGATIONS = frozenset("sum min max avg group stddev stdvar count count_values bottomk topk quantile limitk limit_ratio".split())
 _IDENT = re.compile(r"[A-Za-z_:][A-Za-z0-9_:]*")
 _NUMBER = re.compile(r"(?:0[xX][0-9A-Fa-f]+|[0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)[A-Za-z0-9_]*")
 # Grafana template variables: $var, ${var}, ${var:format}, [[var]].

@@ -61,16 +61,31 @@ def test_pose_evidence_sees_a_matching_and_a_mismatching_patch() -> None:
     grid = np.stack(np.meshgrid(np.linspace(-40, 40, 30), np.linspace(-40, 40, 30)), -1).reshape(-1, 2)
     points = np.column_stack([grid, np.zeros(len(grid))])
     normals = np.tile([0.0, 0.0, -1.0], (len(points), 1))
-    reg = Registration(R=np.eye(3), t=np.array([0.0, 0.0, 800.0]), inlier_count=50, inlier_ratio=0.5, rmse_mm=2.0,
-                       inlier_pairs=np.zeros((0, 2), np.int64), iterations=1, ok=True, backend="torch")
+    reg = Registration(
+        R=np.eye(3),
+        t=np.array([0.0, 0.0, 800.0]),
+        inlier_count=50,
+        inlier_ratio=0.5,
+        rmse_mm=2.0,
+        inlier_pairs=np.zeros((0, 2), np.int64),
+        iterations=1,
+        ok=True,
+        backend="torch",
+    )
     seen = Observation(rgb, depth_normals(depth, K))
-    red = pose_evidence(reg, points, normals, np.eye(3), reg.t, depth, K, 10.0, colors=np.tile([0.8, 0.16, 0.16], (len(points), 1)), observation=seen)
+    red = pose_evidence(
+        reg, points, normals, np.eye(3), reg.t, depth, K, 10.0, colors=np.tile([0.8, 0.16, 0.16], (len(points), 1)), observation=seen
+    )
     assert red.agree_ratio > 0.95 and red.colour_agreement > 0.95 and red.normal_agreement > 0.99
-    green = pose_evidence(reg, points, normals, np.eye(3), reg.t, depth, K, 10.0, colors=np.tile([0.1, 0.8, 0.1], (len(points), 1)), observation=seen)
+    green = pose_evidence(
+        reg, points, normals, np.eye(3), reg.t, depth, K, 10.0, colors=np.tile([0.1, 0.8, 0.1], (len(points), 1)), observation=seen
+    )
     assert green.colour_agreement == 0.0
     # Tilted model normals (the pose's surface is not the image's) lower the normal agreement.
     side = np.tile([np.sin(1.2), 0.0, -np.cos(1.2)], (len(points), 1))
-    tilted = pose_evidence(reg, points, side, np.eye(3), reg.t, depth, K, 10.0, colors=np.tile([0.8, 0.16, 0.16], (len(points), 1)), observation=seen)
+    tilted = pose_evidence(
+        reg, points, side, np.eye(3), reg.t, depth, K, 10.0, colors=np.tile([0.8, 0.16, 0.16], (len(points), 1)), observation=seen
+    )
     assert tilted.normal_agreement == pytest.approx(np.cos(1.2), abs=0.02)
     # Without an observation the appearance features are 0, the geometric ones unchanged.
     plain = pose_evidence(reg, points, normals, np.eye(3), reg.t, depth, K, 10.0)

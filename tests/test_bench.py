@@ -30,8 +30,14 @@ _spec.loader.exec_module(records_module)
 
 def _run_bench(script: str, *args: str, out: Path, timeout: float = 300) -> list[dict]:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, str(REPO / "bench" / script), *args, "--json", str(out)], cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "bench" / script), *args, "--json", str(out)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.strip(), "a bench prints its table"
     records = json.loads(out.read_text())
@@ -62,9 +68,28 @@ def test_check_records_names_the_bad_record() -> None:
 
 @pytest.mark.slow
 def test_registration_bench_compares_both_backends(tmp_path: Path) -> None:
-    records = _run_bench("registration.py", "--models", str(LMO_MODELS), "--objects", "1", "--trials", "2", "--iterations", "300",
-                         "--pairs", "300", "--inlier-ratios", "0.5", "--devices", "cpu", "--repeats", "1",
-                         "--threads", "1", out=tmp_path / "r.json")
+    records = _run_bench(
+        "registration.py",
+        "--models",
+        str(LMO_MODELS),
+        "--objects",
+        "1",
+        "--trials",
+        "2",
+        "--iterations",
+        "300",
+        "--pairs",
+        "300",
+        "--inlier-ratios",
+        "0.5",
+        "--devices",
+        "cpu",
+        "--repeats",
+        "1",
+        "--threads",
+        "1",
+        out=tmp_path / "r.json",
+    )
     success = _by_metric(records, "success_rate")
     assert {r["params"]["backend"] for r in success} == {"torch", "open3d"}
     # Half the pairs right and 300 triples: both recover the poses (the torch backend runs both
@@ -75,16 +100,42 @@ def test_registration_bench_compares_both_backends(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_sparse_conv_bench_reports_time_and_memory(tmp_path: Path) -> None:
-    records = _run_bench("sparse_conv.py", "--net", "MinkUNet14-small", "--voxels", "2000", "--repeats", "1",
-                         "--passes", "forward", "--devices", "cpu", "--threads", "1", out=tmp_path / "s.json")
+    records = _run_bench(
+        "sparse_conv.py",
+        "--net",
+        "MinkUNet14-small",
+        "--voxels",
+        "2000",
+        "--repeats",
+        "1",
+        "--passes",
+        "forward",
+        "--devices",
+        "cpu",
+        "--threads",
+        "1",
+        out=tmp_path / "s.json",
+    )
     assert sorted(r["metric"] for r in records) == ["cpu_ms_median", "latency_ms_median", "peak_rss_mb"]
     assert all(r["value"] > 0 for r in records) and records[0]["params"]["voxels"] == 2000
 
 
 @pytest.mark.slow
 def test_synth_bench_counts_frames(tmp_path: Path) -> None:
-    records = _run_bench("synth.py", "--models", str(LMO_MODELS), "--frames", "2", "--frames-per-scene", "2",
-                         "--size", "160x120", "--workers", "1", out=tmp_path / "y.json")
+    records = _run_bench(
+        "synth.py",
+        "--models",
+        str(LMO_MODELS),
+        "--frames",
+        "2",
+        "--frames-per-scene",
+        "2",
+        "--size",
+        "160x120",
+        "--workers",
+        "1",
+        out=tmp_path / "y.json",
+    )
     fps = _by_metric(records, "frames_per_s")
     assert sorted(r["params"]["write"] for r in fps) == [False, True]
     assert all(r["params"]["frames"] == 2 and r["value"] > 0 for r in fps)
@@ -92,9 +143,28 @@ def test_synth_bench_counts_frames(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
-    records = _run_bench("latency.py", "--models-dir", str(LMO_MODELS), "--objects", "1", "--scene-points", "2000", "--frames", "1", "--repeats", "1",
-                         "--size", "320x240", "--devices", "cpu", "--threads", "1", "--prior", "gt",
-                         out=tmp_path / "l.json")
+    records = _run_bench(
+        "latency.py",
+        "--models-dir",
+        str(LMO_MODELS),
+        "--objects",
+        "1",
+        "--scene-points",
+        "2000",
+        "--frames",
+        "1",
+        "--repeats",
+        "1",
+        "--size",
+        "320x240",
+        "--devices",
+        "cpu",
+        "--threads",
+        "1",
+        "--prior",
+        "gt",
+        out=tmp_path / "l.json",
+    )
     p50 = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
     assert {"decode_ms_p50", "preprocess_ms_p50", "network_ms_p50", "total_ms_p50"} <= set(p50), sorted(p50)
     assert p50["total_ms_p50"] >= p50["network_ms_p50"] > 0
@@ -104,23 +174,58 @@ def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
 def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path: Path) -> None:
     """`--estimator` lays settings over the checkpoint's: production re-centres its crops, and
     with `recentre` off no time goes to it; the records say which settings ran."""
-    args = ["--models-dir", str(LMO_MODELS), "--objects", "1", "--scene-points", "2000", "--frames", "1", "--repeats", "1",
-            "--size", "320x240", "--devices", "cpu", "--threads", "1", "--prior", "gt"]
+    args = [
+        "--models-dir",
+        str(LMO_MODELS),
+        "--objects",
+        "1",
+        "--scene-points",
+        "2000",
+        "--frames",
+        "1",
+        "--repeats",
+        "1",
+        "--size",
+        "320x240",
+        "--devices",
+        "cpu",
+        "--threads",
+        "1",
+        "--prior",
+        "gt",
+    ]
     p50 = {}
     for on in (True, False):
         records = _run_bench("latency.py", *args, "--estimator", f'{{"recentre": {str(on).lower()}}}', out=tmp_path / f"{on}.json")
         assert all(r["params"]["estimator"] == {"recentre": on} for r in records)
         p50[on] = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
     assert p50[True]["recentre_ms_p50"] > 0 and p50[False]["recentre_ms_p50"] == 0
-    proc = subprocess.run([sys.executable, str(REPO / "bench" / "latency.py"), "--estimator", '{"recentre": 3}'],
-                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "latency.py"), "--estimator", '{"recentre": 3}'],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "--estimator" in proc.stderr and "recentre" in proc.stderr, proc.stderr
 
 
 @pytest.mark.slow
 def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: Path, tmp_path: Path) -> None:
-    records = _run_bench("accuracy.py", "--split", str(one_frame_split), "--model", "lmo@production",
-                         "--prior", "gt", "--max-frames", "1", "--threads", "1", out=tmp_path / "a.json")
+    records = _run_bench(
+        "accuracy.py",
+        "--split",
+        str(one_frame_split),
+        "--model",
+        "lmo@production",
+        "--prior",
+        "gt",
+        "--max-frames",
+        "1",
+        "--threads",
+        "1",
+        out=tmp_path / "a.json",
+    )
     add = _by_metric(records, "ADD(S)-0.1d")
     assert {r["params"]["method"] for r in add} == {"fcgf6d", "fpfh_ransac_icp"}
     assert all(0.0 <= r["value"] <= 1.0 for r in add)
@@ -129,15 +234,19 @@ def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: P
 
 @pytest.mark.slow
 def test_accuracy_bench_refuses_a_bad_estimator_setting(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, str(REPO / "bench" / "accuracy.py"), "--split", str(tmp_path),
-                           "--estimator", '{"hypotheses": 0}'], cwd=REPO, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "accuracy.py"), "--split", str(tmp_path), "--estimator", '{"hypotheses": 0}'],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "--estimator" in proc.stderr and "hypotheses" in proc.stderr, proc.stderr
 
 
 @pytest.mark.slow
 def test_load_bench_against_a_server_it_starts(tmp_path: Path) -> None:
-    records = _run_bench("load.py", "--concurrency", "1", "--seconds", "2", "--objects", "1", "--size", "320x240",
-                         out=tmp_path / "d.json")
+    records = _run_bench("load.py", "--concurrency", "1", "--seconds", "2", "--objects", "1", "--size", "320x240", out=tmp_path / "d.json")
     values = {r["metric"]: r["value"] for r in records}
     assert values["errors"] == 0 and values["rps"] > 0 and values["p99_ms"] >= values["p50_ms"] > 0
     assert values["peak_rss_mb"] > 100  # the server's model and torch, sampled by pid

@@ -25,8 +25,9 @@ SEED = 11
 
 @pytest.fixture(scope="module")
 def cfg() -> SynthConfig:
-    return SynthConfig(camera=CameraConfig().scaled(160, 120), frames_per_scene=2,
-                       layout=LayoutConfig(objects_per_scene=(3, 4), second_instance_prob=0.5))
+    return SynthConfig(
+        camera=CameraConfig().scaled(160, 120), frames_per_scene=2, layout=LayoutConfig(objects_per_scene=(3, 4), second_instance_prob=0.5)
+    )
 
 
 @pytest.fixture(scope="module")

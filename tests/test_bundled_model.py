@@ -84,8 +84,14 @@ def _solve_instances(bundle, estimator: PoseEstimator, frame) -> list[tuple[bool
             results.append((False, None))
             continue
         entry = bundle.objects[inst.obj_id]
-        err = add_or_adds(entry.points_mm.numpy().astype(np.float64), np.asarray(inst.R_m2c), np.asarray(inst.t_m2c),
-                          poses[0].R, poses[0].t, entry.symmetric)
+        err = add_or_adds(
+            entry.points_mm.numpy().astype(np.float64),
+            np.asarray(inst.R_m2c),
+            np.asarray(inst.t_m2c),
+            poses[0].R,
+            poses[0].t,
+            entry.symmetric,
+        )
         results.append((bool(err < 0.1 * entry.diameter_mm), poses[0].confidence))
     return results
 
@@ -212,11 +218,27 @@ def test_evaluate_cli_applies_estimator_overrides_and_refuses_bad_ones(tmp_path,
 
     cfg = SynthConfig.model_validate({"frames_per_scene": 1})
     cfg = SynthConfig.model_validate({**cfg.model_dump(), "camera": cfg.camera.scaled(320, 240).model_dump()})
-    render_split(LMO_MODELS, tmp_path / "split", scenes=1, seed=FRESH_SEED + 1, cfg=cfg, object_ids=[5, 8, 9],
-                 workers=1, progress=False)
+    render_split(LMO_MODELS, tmp_path / "split", scenes=1, seed=FRESH_SEED + 1, cfg=cfg, object_ids=[5, 8, 9], workers=1, progress=False)
     out = tmp_path / "eval.json"
-    assert main(["--model", REF, "--split", str(tmp_path / "split"), "--prior", "gt", "--threads", "1",
-                 "--estimator", '{"ransac_iterations": 400, "hypotheses": 2}', "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "--model",
+                REF,
+                "--split",
+                str(tmp_path / "split"),
+                "--prior",
+                "gt",
+                "--threads",
+                "1",
+                "--estimator",
+                '{"ransac_iterations": 400, "hypotheses": 2}',
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     report = json.loads(out.read_text())
     tuned = ModelStore(default_root()).read_manifest(REF)["estimator"]
     assert report["estimator"] == {**report["estimator"], **tuned, "ransac_iterations": 400, "hypotheses": 2}

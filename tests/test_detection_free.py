@@ -29,14 +29,23 @@ def _render(seed: int, objects: tuple[int, int], second_instance: float) -> Rend
     cfg = SynthConfig(layout=LayoutConfig(objects_per_scene=objects, second_instance_prob=second_instance), frames_per_scene=1)
     (frame,) = render_scene(catalogue, cfg, seed, 0, nthreads=1)
     instances = [
-        {"obj_id": int(i.obj_id), "R": np.asarray(i.R_m2c), "t": np.asarray(i.t_m2c), "visib_fract": float(i.visib_fract),
-         "bbox_visib": list(i.bbox_visib), "mask_visib": np.asarray(i.mask_visib, bool)}
+        {
+            "obj_id": int(i.obj_id),
+            "R": np.asarray(i.R_m2c),
+            "t": np.asarray(i.t_m2c),
+            "visib_fract": float(i.visib_fract),
+            "bbox_visib": list(i.bbox_visib),
+            "mask_visib": np.asarray(i.mask_visib, bool),
+        }
         for i in frame.instances
     ]
     return RenderedFrame(
-        rgb=frame.rgb, depth=frame.depth_mm, K=np.asarray(frame.K, np.float64),
+        rgb=frame.rgb,
+        depth=frame.depth_mm,
+        K=np.asarray(frame.K, np.float64),
         rgb_png=cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes(),
-        depth_png=cv2.imencode(".png", frame.depth_mm)[1].tobytes(), instances=instances,
+        depth_png=cv2.imencode(".png", frame.depth_mm)[1].tobytes(),
+        instances=instances,
     )
 
 

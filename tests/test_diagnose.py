@@ -53,8 +53,7 @@ def test_diagnose_cli_on_a_rendered_split(one_frame_split: Path, tmp_path: Path)
 
 
 def test_diagnose_refuses_bad_variants(one_frame_split: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    for bad, message in (('{"base": {}}', "'base' is the checkpoint's"), ('{"x": {"hypotheses": 0}}', "hypotheses"),
-                         ('[1]', "want")):
+    for bad, message in (('{"base": {}}', "'base' is the checkpoint's"), ('{"x": {"hypotheses": 0}}', "hypotheses"), ("[1]", "want")):
         with pytest.raises(SystemExit) as exc:
             main(["--split", str(one_frame_split), "--variants", bad])
         assert exc.value.code == 2

@@ -40,7 +40,8 @@ def scene():
     # Full LM-O resolution with mild depth noise: the oracle features are exact, so what limits
     # the poses here is the geometry the estimator sees, not the network.
     cfg = SynthConfig(
-        view=ViewConfig(shadows=False), frames_per_scene=1,
+        view=ViewConfig(shadows=False),
+        frames_per_scene=1,
         layout=LayoutConfig(objects_per_scene=(3, 3), second_instance_prob=1.0),
         depth=DepthNoiseConfig(axial_base_mm=0.5, axial_quad_per_mm=0.5e-6),
     )
@@ -62,15 +63,29 @@ def _oracle(frame, catalogue, rng: np.random.Generator):
     for obj in catalogue:
         points, colors, normals = sample_surface(obj, preprocess.object_points, rng)
         objects[obj.id] = ObjectEntry(
-            id=obj.id, name=obj.name, diameter_mm=obj.diameter_mm, symmetric=obj.symmetric,
-            points_mm=torch.from_numpy(points), colors=torch.from_numpy(colors), normals=torch.from_numpy(normals),
+            id=obj.id,
+            name=obj.name,
+            diameter_mm=obj.diameter_mm,
+            symmetric=obj.symmetric,
+            points_mm=torch.from_numpy(points),
+            colors=torch.from_numpy(colors),
+            normals=torch.from_numpy(normals),
             features=torch.from_numpy(_fourier(points.astype(np.float64), basis)),
             symmetries_discrete=np.asarray(obj.symmetries_discrete).reshape(-1, 4, 4),
         )
-    net_cfg = UNetConfig(arch="custom", block="basic", layers=(1,) * 8, planes=(8,) * 8, init_dim=8, in_channels=3,
-                         out_channels=FEATURE_DIM, first_kernel=3)
-    bundle = ModelBundle(name="oracle", version="1", scene_net=build_unet(net_cfg).eval(), network=net_cfg,
-                         preprocess=preprocess, objects=objects, device=torch.device("cpu"), manifest={})
+    net_cfg = UNetConfig(
+        arch="custom", block="basic", layers=(1,) * 8, planes=(8,) * 8, init_dim=8, in_channels=3, out_channels=FEATURE_DIM, first_kernel=3
+    )
+    bundle = ModelBundle(
+        name="oracle",
+        version="1",
+        scene_net=build_unet(net_cfg).eval(),
+        network=net_cfg,
+        preprocess=preprocess,
+        objects=objects,
+        device=torch.device("cpu"),
+        manifest={},
+    )
 
     def scene_features(prepared, hide: set[int] = frozenset()) -> torch.Tensor:
         feats = rng.normal(size=(len(prepared.points_mm), FEATURE_DIM)).astype(np.float32) / np.sqrt(FEATURE_DIM)
@@ -91,10 +106,7 @@ def _errors(poses, frame, bundle, obj_id):
     gts = [i for i in frame.instances if i.obj_id == obj_id]
     entry = bundle.objects[obj_id]
     points = entry.points_mm.numpy().astype(np.float64)
-    return [
-        min(add_or_adds(points, np.asarray(g.R_m2c), np.asarray(g.t_m2c), p.R, p.t, entry.symmetric) for g in gts)
-        for p in poses
-    ]
+    return [min(add_or_adds(points, np.asarray(g.R_m2c), np.asarray(g.t_m2c), p.R, p.t, entry.symmetric) for g in gts) for p in poses]
 
 
 @pytest.mark.slow
@@ -121,8 +133,7 @@ def test_detection_box_restricts_the_search_to_one_instance(scene) -> None:
     prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
     target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
     x, y, w, h = target.bbox_visib
-    poses, _, _ = estimator.solve(prepared, oracle(prepared), objects=[twice], detections=[Detection(twice, (x, y, w, h))],
-                                  max_instances=2)
+    poses, _, _ = estimator.solve(prepared, oracle(prepared), objects=[twice], detections=[Detection(twice, (x, y, w, h))], max_instances=2)
     assert len(poses) == 1
     assert np.linalg.norm(poses[0].t - np.asarray(target.t_m2c)) < 0.1 * bundle.objects[twice].diameter_mm
 
@@ -364,8 +375,13 @@ def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
     # Never settled (no confidence reaches 1): the unboxed object asks for its second proposal.
     # Mutual matching of random features gives the box no pose or a doubtful one: it falls back.
     cfg = EstimatorConfig(
-        ransac_iterations=3000, matching_top_k=1, hypotheses=1, sampling="uniform",
-        proposals_per_object=2, proposals_per_neutral_object=2, proposal_stop_confidence=1.0,
+        ransac_iterations=3000,
+        matching_top_k=1,
+        hypotheses=1,
+        sampling="uniform",
+        proposals_per_object=2,
+        proposals_per_neutral_object=2,
+        proposal_stop_confidence=1.0,
     )
     estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
     prepared = estimator.prepare(rgbd, [det], objects=[twice, other])
@@ -400,7 +416,10 @@ def test_later_proposals_need_colour_evidence(scene) -> None:
     passes: dict[float, int] = {}
     for min_score in (-1e9, 1e9):
         cfg = EstimatorConfig(
-            ransac_iterations=1000, proposals_per_object=2, proposals_per_neutral_object=2, proposal_stop_confidence=1.0,
+            ransac_iterations=1000,
+            proposals_per_object=2,
+            proposals_per_neutral_object=2,
+            proposal_stop_confidence=1.0,
             proposal_min_score=min_score,
         )
         estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)

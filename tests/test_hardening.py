@@ -26,8 +26,16 @@ ADMIN = {"Authorization": f"Bearer {TOKEN}"}
 LMO_IDS = (1, 5, 6, 8, 9, 10, 11, 12)
 # Short limits so that each trigger test runs in seconds.
 HARDENED = dict(
-    header_timeout_s=1.0, keep_alive_s=1.0, body_chunk_timeout_s=1.0, upload_timeout_s=10.0, queue_size=4,
-    max_uploads=32, max_connections=200, admin_token=TOKEN, warmup=False, reload_poll_s=0,
+    header_timeout_s=1.0,
+    keep_alive_s=1.0,
+    body_chunk_timeout_s=1.0,
+    upload_timeout_s=10.0,
+    queue_size=4,
+    max_uploads=32,
+    max_connections=200,
+    admin_token=TOKEN,
+    warmup=False,
+    reload_poll_s=0,
 )
 
 
@@ -68,9 +76,7 @@ def _heavy_settings() -> dict[str, Any]:
     """One solve worker and many RANSAC iterations: a request for every object takes seconds."""
     from fcgf6d.estimator import EstimatorConfig
 
-    estimator = EstimatorConfig(
-        ransac_iterations=200_000, hypotheses=64, matching_top_k=64, icp_iterations=100, seed=TEST_ESTIMATOR_SEED
-    )
+    estimator = EstimatorConfig(ransac_iterations=200_000, hypotheses=64, matching_top_k=64, icp_iterations=100, seed=TEST_ESTIMATOR_SEED)
     return dict(solve_workers=1, estimator=estimator)
 
 
@@ -168,9 +174,7 @@ def test_cost_budget_refuses_before_heavy_work(hardened, rendered_frames):
     frame = rendered_frames[0]
     detections = [{"object_id": 1, "bbox": [10, 10, 100, 100]}] * 20
     start = time.perf_counter()
-    response = httpx.post(
-        f"{hardened.url}/estimate", files=frame.parts(objects=[1], detections=detections, max_instances=2), timeout=30
-    )
+    response = httpx.post(f"{hardened.url}/estimate", files=frame.parts(objects=[1], detections=detections, max_instances=2), timeout=30)
     _error(response, 422, "over_budget")  # 76,800 px x 21 searches x 2 instances > 76,800 x 40
     assert time.perf_counter() - start < 1.0
     response = httpx.post(f"{hardened.url}/estimate", files=frame.parts(detections=detections * 4), timeout=30)
@@ -246,14 +250,22 @@ def _closed_by_server(sock: socket.socket, within_s: float) -> bool:
     return False
 
 
+def _read_until_closed(sock, timeout_s: float = 10.0) -> bytes:
+    """Everything the server sends until it closes the connection (it answers with `Connection: close`)."""
+    sock.settimeout(timeout_s)
+    chunks = []
+    while chunk := sock.recv(65536):
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
 def test_slow_uploaders_cost_a_socket_not_a_worker(hardened, rendered_frames):
     frame = rendered_frames[0]
     unloaded = _unloaded(hardened, frame)
     request = httpx.Request("POST", f"{hardened.url}/estimate", files=frame.parts())
     body = request.read()
     head = (
-        f"POST /estimate HTTP/1.1\r\nHost: x\r\nContent-Type: {request.headers['content-type']}\r\n"
-        f"Content-Length: {len(body)}\r\n\r\n"
+        f"POST /estimate HTTP/1.1\r\nHost: x\r\nContent-Type: {request.headers['content-type']}\r\nContent-Length: {len(body)}\r\n\r\n"
     ).encode()
     slow = [_open(hardened) for _ in range(16)]  # 4 x queue_size slow uploaders
     try:
@@ -273,7 +285,7 @@ def test_slow_uploaders_cost_a_socket_not_a_worker(hardened, rendered_frames):
             _within_twice(hardened, frame, unloaded)
             assert hardened.engine._uploading == 16 and hardened.engine._admitted == 0
         # A body that stops arriving is answered 408 after body_chunk_timeout_s (1 s here).
-        answer = slow[0].recv(65536)
+        answer = _read_until_closed(slow[0])  # headers and body may come in separate segments
         assert answer.startswith(b"HTTP/1.1 408") and b'"body_timeout"' in answer, answer[:300]
     finally:
         for sock in slow:

@@ -18,10 +18,15 @@ pytestmark = pytest.mark.server
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture], derandomize=True)
 
 json_leaves = st.one_of(
-    st.none(), st.booleans(), st.integers(min_value=-(10**30), max_value=10**30),
-    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=20),
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(10**30), max_value=10**30),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=20),
 )
-json_values = st.recursive(json_leaves, lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=5), inner, max_size=5), max_leaves=20)
+json_values = st.recursive(
+    json_leaves, lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=5), inner, max_size=5), max_leaves=20
+)
 
 
 def _dumps(value: Any) -> str:
@@ -35,18 +40,35 @@ intrinsics = st.one_of(
     st.text(max_size=50),
     st.integers(1, 60).map(lambda n: "[" * n * 100 + "]" * n * 100),
 )
-object_refs = st.one_of(st.integers(-(10**20), 10**20), st.sampled_from([1, 5, 6, 8, "ape", "can", "²", "٣", "-0", " 1 "]), st.text(max_size=30))
+object_refs = st.one_of(
+    st.integers(-(10**20), 10**20), st.sampled_from([1, 5, 6, 8, "ape", "can", "²", "٣", "-0", " 1 "]), st.text(max_size=30)
+)
 objects = st.one_of(st.lists(object_refs, max_size=30).map(_dumps), json_values.map(_dumps), st.text(max_size=40))
 detections = st.one_of(
+    st.lists(st.fixed_dictionaries({"object_id": object_refs, "bbox": st.lists(json_leaves, min_size=0, max_size=5)}), max_size=8).map(
+        _dumps
+    ),
     st.lists(
-        st.fixed_dictionaries({"object_id": object_refs, "bbox": st.lists(json_leaves, min_size=0, max_size=5)}), max_size=8
+        st.fixed_dictionaries({"object_id": st.sampled_from([1, 5, 6]), "bbox": st.lists(st.floats(-1e9, 1e9), min_size=4, max_size=4)}),
+        max_size=4,
     ).map(_dumps),
-    st.lists(st.fixed_dictionaries({"object_id": st.sampled_from([1, 5, 6]), "bbox": st.lists(st.floats(-1e9, 1e9), min_size=4, max_size=4)}), max_size=4).map(_dumps),
     json_values.map(_dumps),
 )
-scalars = st.one_of(st.text(max_size=12), st.integers(-(10**6), 10**6).map(str), st.floats(allow_nan=True).map(str), st.sampled_from(["true", "no", "1e999", "²"]))
-EXTRA = {"intrinsics": intrinsics, "objects": objects, "detections": detections, "depth_scale": scalars,
-         "max_instances": scalars, "min_confidence": scalars, "refine": scalars}
+scalars = st.one_of(
+    st.text(max_size=12),
+    st.integers(-(10**6), 10**6).map(str),
+    st.floats(allow_nan=True).map(str),
+    st.sampled_from(["true", "no", "1e999", "²"]),
+)
+EXTRA = {
+    "intrinsics": intrinsics,
+    "objects": objects,
+    "detections": detections,
+    "depth_scale": scalars,
+    "max_instances": scalars,
+    "min_confidence": scalars,
+    "refine": scalars,
+}
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +85,11 @@ def _check(response: httpx.Response) -> None:
 
 
 @FUZZ
-@given(fields=st.dictionaries(st.sampled_from(sorted(EXTRA)), st.none(), max_size=4).flatmap(
-    lambda keys: st.fixed_dictionaries({k: EXTRA[k] for k in keys})))
+@given(
+    fields=st.dictionaries(st.sampled_from(sorted(EXTRA)), st.none(), max_size=4).flatmap(
+        lambda keys: st.fixed_dictionaries({k: EXTRA[k] for k in keys})
+    )
+)
 def test_fuzzed_fields_never_give_a_500(fuzzed, rendered_frames, fields):
     frame = rendered_frames[0]
     parts = {**frame.parts(objects=[1]), **{k: (None, v.encode("utf-8", "surrogatepass"), "text/plain") for k, v in fields.items()}}
@@ -76,8 +101,10 @@ def test_fuzzed_fields_never_give_a_500(fuzzed, rendered_frames, fields):
 def test_fuzzed_multipart_bodies_never_give_a_500(fuzzed, body, boundary, head):
     prefix = f'--{boundary}\r\nContent-Disposition: form-data; name="rgb"\r\n\r\n'.encode() if head else b""
     response = httpx.post(
-        f"{fuzzed.url}/estimate", content=prefix + body,
-        headers={"Content-Type": f"multipart/form-data; boundary={boundary}" if boundary else "multipart/form-data"}, timeout=60,
+        f"{fuzzed.url}/estimate",
+        content=prefix + body,
+        headers={"Content-Type": f"multipart/form-data; boundary={boundary}" if boundary else "multipart/form-data"},
+        timeout=60,
     )
     _check(response)
     assert 400 <= response.status_code < 500

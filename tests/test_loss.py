@@ -121,8 +121,7 @@ def test_infonce_object_negatives_reach_unmatched_object_voxels() -> None:
     fo = torch.eye(n_obj) * 10.0
     fo[4] = fo[0]
     full = _pair(fo, fo.clone(), n_obj, radius=1.0)
-    pair = LossPair(fo, fo[:n_matched].clone(), full.obj_points_mm, full.scene_points_mm[:n_matched],
-                    full.positives[:n_matched], 1.0, 1.0)
+    pair = LossPair(fo, fo[:n_matched].clone(), full.obj_points_mm, full.scene_points_mm[:n_matched], full.positives[:n_matched], 1.0, 1.0)
     base = infonce_loss([pair], LossConfig(kind="infonce"), torch.Generator()).parts
     assert base["nce_s2o"] < 1e-3
     cfg = LossConfig(kind="infonce", infonce_object_negatives=n_obj)
@@ -137,8 +136,7 @@ def test_infonce_object_negatives_reach_unmatched_object_voxels() -> None:
 
 def test_batch_without_positives_gives_zero_with_graph() -> None:
     fo = torch.randn(10, 8, requires_grad=True)
-    pair = LossPair(fo, torch.randn(12, 8), torch.rand(10, 3), torch.rand(12, 3),
-                    torch.zeros((0, 2), dtype=torch.int64), 1.0, 1.0)
+    pair = LossPair(fo, torch.randn(12, 8), torch.rand(10, 3), torch.rand(12, 3), torch.zeros((0, 2), dtype=torch.int64), 1.0, 1.0)
     for kind in ("hardest_contrastive", "infonce"):
         terms = compute_loss([pair], LossConfig(kind=kind), torch.Generator())
         assert terms.total.item() == 0.0

@@ -10,9 +10,7 @@ from fcgf6d.matching import mutual_nearest, nearest_neighbours
 pytestmark = pytest.mark.unit
 
 
-def _features(
-    m: int, n: int, f: int, seed: int, dtype: torch.dtype = torch.float64
-) -> tuple[torch.Tensor, torch.Tensor]:
+def _features(m: int, n: int, f: int, seed: int, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     return torch.randn(m, f, generator=g, dtype=dtype), torch.randn(n, f, generator=g, dtype=dtype)
 

@@ -10,8 +10,18 @@ import numpy as np
 import pytest
 
 from fcgf6d.metrics import (
-    PoseScore, accuracy_per_object, add, add_or_adds, adds, adds_auc, fmr, format_table, inlier_ratio,
-    rre_deg, rte_mm, score_pose,
+    PoseScore,
+    accuracy_per_object,
+    add,
+    add_or_adds,
+    adds,
+    adds_auc,
+    fmr,
+    format_table,
+    inlier_ratio,
+    rre_deg,
+    rte_mm,
+    score_pose,
 )
 
 pytestmark = pytest.mark.unit

@@ -52,8 +52,7 @@ def test_positives_only_on_the_instance_mask_and_capped() -> None:
 
 
 def test_positives_empty_mask() -> None:
-    pairs = mine_positives(np.zeros((5, 3)), np.ones((4, 3)), np.zeros(4, bool), 4.0, 10,
-                           np.random.default_rng(0))
+    pairs = mine_positives(np.zeros((5, 3)), np.ones((4, 3)), np.zeros(4, bool), 4.0, 10, np.random.default_rng(0))
     assert pairs.shape == (0, 2)
 
 

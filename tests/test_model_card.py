@@ -37,8 +37,7 @@ def test_pruned_versions_keep_their_rows_and_production_is_marked(tmp_path: Path
     production's row and per-object table marked."""
     production = ModelStore(default_root()).aliases("lmo")["production"]
     store_root = tmp_path / "store"
-    shutil.copytree(default_root() / "lmo" / "versions" / str(production),
-                    store_root / "lmo" / "versions" / str(production))
+    shutil.copytree(default_root() / "lmo" / "versions" / str(production), store_root / "lmo" / "versions" / str(production))
     (store_root / "lmo" / "aliases.json").write_text(json.dumps({"aliases": {"production": production}, "counter": 1}))
     card = build_card(store_root, DEFAULT_HISTORY)
     archived = sorted(int(p.stem.split("@")[1]) for p in DEFAULT_HISTORY.glob("lmo@*.json"))
@@ -66,9 +65,7 @@ def test_an_edited_archive_copy_is_refused(tmp_path: Path) -> None:
         collect_manifests(ModelStore(tmp_path / "empty"), history)
 
 
-def test_check_reports_a_stale_card_and_writing_archives_new_versions(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_check_reports_a_stale_card_and_writing_archives_new_versions(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`--check` changes nothing; writing the card first archives the store's versions the
     history lacks (a new publish), verbatim."""
     history = tmp_path / "history"

@@ -205,9 +205,7 @@ def test_publish_killed_while_writing_leaves_no_version(store: ModelStore, tmp_p
 def test_publisher_killed_at_random_times_leaves_store_valid(store: ModelStore) -> None:
     rng = np.random.default_rng(7)
     for _ in range(5):
-        proc = subprocess.Popen(
-            [sys.executable, "-c", _PUBLISH_FOREVER, str(store.root)], env=_env(), stdout=subprocess.PIPE
-        )
+        proc = subprocess.Popen([sys.executable, "-c", _PUBLISH_FOREVER, str(store.root)], env=_env(), stdout=subprocess.PIPE)
         try:
             assert proc.stdout is not None and proc.stdout.readline() == b"ready\n"
             time.sleep(float(rng.uniform(0.0, 0.4)))
@@ -420,8 +418,26 @@ def test_gc_keeps_aliased_and_newest_versions(store: ModelStore) -> None:
 
 @pytest.mark.parametrize(
     "ref",
-    ["", "@", "pose@", "@1", "pose@@1", "pose@1@2", "../pose", "po/se", "po\\se", ".hidden", "a..b",
-     "pose@0", "pose@01", "pose@-1", "pose@../x", "pose@lat est", "pose@1a", "x" * 200],
+    [
+        "",
+        "@",
+        "pose@",
+        "@1",
+        "pose@@1",
+        "pose@1@2",
+        "../pose",
+        "po/se",
+        "po\\se",
+        ".hidden",
+        "a..b",
+        "pose@0",
+        "pose@01",
+        "pose@-1",
+        "pose@../x",
+        "pose@lat est",
+        "pose@1a",
+        "x" * 200,
+    ],
 )
 def test_bad_refs_raise_invalid_ref(store: ModelStore, ref: str) -> None:
     with pytest.raises(InvalidRef, match="invalid"):
@@ -435,9 +451,7 @@ def test_bad_aliases_raise_invalid_ref(store: ModelStore, alias: str) -> None:
         store.promote("pose", 1, alias)
 
 
-@pytest.mark.parametrize(
-    "file_name", ["../x", "a/b", "/abs", "", ".hidden", "..", "a..b", "a b", "x\x00", "-rf", MANIFEST_NAME]
-)
+@pytest.mark.parametrize("file_name", ["../x", "a/b", "/abs", "", ".hidden", "..", "a..b", "a b", "x\x00", "-rf", MANIFEST_NAME])
 def test_bad_file_names_are_refused_before_writing(store: ModelStore, file_name: str) -> None:
     with pytest.raises(InvalidFileName):
         store.publish("pose", {"ok.bin": b"1", file_name: b"2"}, {})
@@ -478,6 +492,7 @@ def test_publish_from_folder_and_paths(store: ModelStore, tmp_path: Path) -> Non
 
 
 # --------------------------------------------------------------------------- tensors
+
 
 @pytest.mark.parametrize("device", ["cpu", "cuda"])
 def test_load_tensors_on_device(store: ModelStore, device: str) -> None:
@@ -526,8 +541,12 @@ def test_load_tensors_refuses_corrupt_weights(store: ModelStore) -> None:
 def _cli(*args: str, root: Path | None = None, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     prefix = ["--root", str(root)] if root is not None else []
     return subprocess.run(
-        [sys.executable, "-m", "model_store", *prefix, *args], capture_output=True, text=True,
-        env=env or _env(), cwd=REPO, timeout=60,
+        [sys.executable, "-m", "model_store", *prefix, *args],
+        capture_output=True,
+        text=True,
+        env=env or _env(),
+        cwd=REPO,
+        timeout=60,
     )
 
 
@@ -547,8 +566,14 @@ def test_cli_output_into_a_closed_pipe_is_not_an_error() -> None:
     read_end, write_end = os.pipe()
     os.close(read_end)  # every write into the pipe now fails with EPIPE
     try:
-        proc = subprocess.run([sys.executable, "-m", "model_store", "list", "lmo", "--json"], cwd=REPO, env=_env(),
-                              stdout=write_end, stderr=subprocess.PIPE, timeout=60)
+        proc = subprocess.run(
+            [sys.executable, "-m", "model_store", "list", "lmo", "--json"],
+            cwd=REPO,
+            env=_env(),
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+            timeout=60,
+        )
     finally:
         os.close(write_end)
     assert proc.returncode == 0 and b"Traceback" not in proc.stderr, proc.stderr
@@ -578,9 +603,7 @@ def test_cli_end_to_end(tmp_path: Path) -> None:
     assert table[0].split() == ["MODEL", "VERSIONS", "LATEST", "ALIASES"]
     assert table[1].split() == ["pose", "3", "3", "production=1"]
     versions = json.loads(_cli("list", "pose", "--json", root=root).stdout)
-    assert [(r["version"], r["aliases"], r["files"]) for r in versions] == [
-        (1, ["production"], 2), (2, [], 2), (3, ["latest"], 2)
-    ]
+    assert [(r["version"], r["aliases"], r["files"]) for r in versions] == [(1, ["production"], 2), (2, [], 2), (3, ["latest"], 2)]
     text = _cli("list", "pose", root=root).stdout.splitlines()
     assert text[0].split()[:3] == ["VERSION", "CREATED_AT", "FILES"] and len(text) == 4
 
@@ -606,8 +629,14 @@ def test_cli_end_to_end(tmp_path: Path) -> None:
     assert out.returncode == 1 and list(json.loads(out.stdout)["problems"]) == ["weights.bin"]
     assert _cli("promote", "pose", "3", "staging", root=root).returncode == 1
 
-    for args in (["show", "nope"], ["show", "pose@9"], ["show", "../x"], ["promote", "pose", "1", "latest"],
-                 ["publish", "pose", "--from", str(tmp_path / "missing")], ["gc", "pose", "--keep", "0"]):
+    for args in (
+        ["show", "nope"],
+        ["show", "pose@9"],
+        ["show", "../x"],
+        ["promote", "pose", "1", "latest"],
+        ["publish", "pose", "--from", str(tmp_path / "missing")],
+        ["gc", "pose", "--keep", "0"],
+    ):
         out = _cli(*args, root=root)
         assert out.returncode == 1, args
         assert len(out.stderr.splitlines()) == 1 and out.stderr.startswith("error: "), (args, out.stderr)

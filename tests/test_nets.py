@@ -16,6 +16,7 @@ def _parameters(net: torch.nn.Module) -> int:
     """Trainable parameters; a module shared by two networks counts once (`parameters()` dedups)."""
     return sum(p.numel() for p in net.parameters() if p.requires_grad)
 
+
 # A tiny network so that whole-network tests run in a fraction of a second.
 TINY = UNetConfig(
     arch="custom",
@@ -51,9 +52,7 @@ def eval_net(cfg: UNetConfig = TINY, seed: int = 0) -> torch.nn.Module:
     return net.eval()
 
 
-def run(
-    net: torch.nn.Module, coords_list: list[torch.Tensor], feats_list: list[torch.Tensor]
-) -> list[torch.Tensor]:
+def run(net: torch.nn.Module, coords_list: list[torch.Tensor], feats_list: list[torch.Tensor]) -> list[torch.Tensor]:
     x = make_sparse_batch(coords_list, feats_list, "cpu")
     x = x.replace_feats(x.feats.double())
     with torch.no_grad():

@@ -37,8 +37,10 @@ def _header(fmt: str, faces: list[list[int]], texture: str | None = None) -> str
 def write_ply(path: Path, fmt: str, faces: list[list[int]], texture: str | None = None) -> None:
     head = _header(fmt, faces, texture)
     if fmt == "ascii":
-        rows = [" ".join(f"{x:g}" for x in v) + " " + " ".join(str(int(c)) for c in col) + f" {uv[0]:g} {uv[1]:g}"
-                for v, col, uv in zip(VERTS, COLORS, UVS)]
+        rows = [
+            " ".join(f"{x:g}" for x in v) + " " + " ".join(str(int(c)) for c in col) + f" {uv[0]:g} {uv[1]:g}"
+            for v, col, uv in zip(VERTS, COLORS, UVS)
+        ]
         rows += [" ".join(map(str, [len(f), *f])) for f in faces]
         path.write_text(head + "\n".join(rows) + "\n")
     else:
@@ -136,6 +138,7 @@ def test_lmo_catalogue_metadata_and_symmetries() -> None:
     np.testing.assert_allclose(T[0], np.eye(4))
     # The listed symmetry maps the model onto itself (mean nearest-vertex distance ~ mesh spacing).
     from scipy.spatial import cKDTree
+
     v = eggbox.vertices.astype(np.float64)
     moved = v @ T[1, :3, :3].T + T[1, :3, 3]
     assert cKDTree(v).query(moved)[0].mean() < 2.0
@@ -160,8 +163,9 @@ def test_hope_textured_colours_look_right() -> None:
 
 def test_continuous_symmetry_is_discretised(tmp_path: Path) -> None:
     models = _mini_models(tmp_path, texture=False)
-    (models / "models_info.json").write_text(json.dumps({"3": {
-        "diameter": 14.14, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [5, 5, 0]}]}}))
+    (models / "models_info.json").write_text(
+        json.dumps({"3": {"diameter": 14.14, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [5, 5, 0]}]}})
+    )
     (obj,) = load_catalogue(models)
     assert obj.symmetric
     T = symmetry_transforms(obj, continuous_steps=4)

@@ -15,7 +15,9 @@ pytestmark = pytest.mark.unit
 
 def _object_specs(catalogue) -> list[tuple[int, float, np.ndarray]]:
     rng = np.random.default_rng(0)
-    return [(o.id, float(o.diameter_mm), chroma_histogram(sample_surface(o, 2048, rng)[1], ProposalConfig().chroma_bins)) for o in catalogue]
+    return [
+        (o.id, float(o.diameter_mm), chroma_histogram(sample_surface(o, 2048, rng)[1], ProposalConfig().chroma_bins)) for o in catalogue
+    ]
 
 
 def test_proposals_put_a_candidate_near_most_visible_objects(rendered_frames, lmo_catalogue) -> None:

@@ -60,9 +60,7 @@ def pose() -> tuple[np.ndarray, np.ndarray]:
     return Rotation.from_euler("xyz", [30, -20, 60], degrees=True).as_matrix(), np.array([20.0, -10.0, 600.0])
 
 
-def _render_depth(
-    obj: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, h: int = 480, w: int = 640
-) -> np.ndarray:
+def _render_depth(obj: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, h: int = 480, w: int = 640) -> np.ndarray:
     """(H, W) float32 z-depth in mm of the posed mesh (0 = background), by ray casting."""
     mesh = o3d.t.geometry.TriangleMesh()
     mesh.vertex.positions = o3d.core.Tensor((obj.vertices.astype(np.float64) @ R.T + t).astype(np.float32))
@@ -149,11 +147,13 @@ def test_hypotheses_keep_a_runner_up_that_the_depth_image_prefers(ape_points, po
     dst = np.vstack([dst_true, dst_wrong, rng.uniform(dst_true.min(0), dst_true.max(0), src.shape)])
     n = len(src)
     pick = rng.choice(n, 600, replace=False)
-    pairs = np.concatenate([
-        np.stack([pick[:150], pick[:150]], 1),                 # true pose: 150 inliers
-        np.stack([pick[150:400], n + pick[150:400]], 1),       # wrong pose: 250 inliers
-        np.stack([pick[400:], 2 * n + rng.integers(0, n, 200)], 1),  # outliers
-    ])
+    pairs = np.concatenate(
+        [
+            np.stack([pick[:150], pick[:150]], 1),  # true pose: 150 inliers
+            np.stack([pick[150:400], n + pick[150:400]], 1),  # wrong pose: 250 inliers
+            np.stack([pick[400:], 2 * n + rng.integers(0, n, 200)], 1),  # outliers
+        ]
+    )
     cfg = RegistrationConfig(max_iterations=20000, seed=1, hypotheses=4)
     found = register_hypotheses(src, dst, pairs, cfg)
     assert 2 <= len(found) <= 4 and all(r.ok for r in found)
@@ -169,7 +169,7 @@ def test_hypotheses_keep_a_runner_up_that_the_depth_image_prefers(ape_points, po
     assert len(register_hypotheses(src, dst, pairs, cfg.model_copy(update={"hypotheses": 1}))) == 1
     # Distinct: no two returned poses move the object points by less than the inlier distance.
     for i, a in enumerate(found):
-        for b in found[i + 1:]:
+        for b in found[i + 1 :]:
             assert np.max(np.linalg.norm(src @ (a.R - b.R).T + (a.t - b.t), axis=1)) >= cfg.inlier_distance_mm
     model = ConfidenceModel.default()
     conf = [float(model(confidence_features(r, src, normals, r.R, r.t, rendered, K_LMO, tol_mm=4.0))) for r in found]

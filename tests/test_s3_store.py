@@ -308,7 +308,6 @@ def test_copy_of_the_bundled_production_version_verifies(root: str) -> None:
     assert bucket.list_versions("lmo") == [production.version]
 
 
-
 @pytest.mark.parametrize("kind", ["folder", "bucket"])
 def test_import_version_refuses_what_does_not_match_and_taken_numbers(kind: str, tmp_path: Path, root: str) -> None:
     from model_store.manifest import canonical_json

@@ -41,8 +41,9 @@ def test_scale_profile_starts_the_bucket_the_replicas_and_the_balancer(scale: di
     assert SCALE_SERVICES <= enabled and not {"service", "service-cpu"} & enabled
     assert not unmet_dependencies(scale, enabled)
     for other in (None, "cpu"):  # the profile adds nothing to the others
-        assert not SCALE_SERVICES & enabled_services(compose_config(other), active_profiles(
-            [other] if other else [], compose_env(), read_dotenv(ROOT / ".env")))
+        assert not SCALE_SERVICES & enabled_services(
+            compose_config(other), active_profiles([other] if other else [], compose_env(), read_dotenv(ROOT / ".env"))
+        )
 
 
 def test_replicas_follow_the_bucket_and_publish_no_port(scale: dict[str, Any]) -> None:
@@ -119,8 +120,9 @@ def test_validator_rejects_a_broken_manifest(tmp_path: Path) -> None:
     broken = yaml.safe_load((K8S / "deployment.yaml").read_text())
     broken["spec"]["template"]["spec"]["containers"][0]["readinesProbe"] = {"httpGet": {"path": "/readyz"}}
     (tmp_path / "broken.yaml").write_text(yaml.safe_dump(broken))
-    result = subprocess.run([_validator(), "--strict", "-k", "1.30.0", str(tmp_path / "broken.yaml")],
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [_validator(), "--strict", "-k", "1.30.0", str(tmp_path / "broken.yaml")], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode != 0 and "readinesProbe" in result.stdout + result.stderr
 
 

@@ -154,8 +154,9 @@ def test_request_id_round_trip(service_server):
 def test_metrics_after_requests(service_server, rendered_frames):
     before = service_server.metrics()
     frame = rendered_frames[2]
-    bodies = [httpx.post(f"{service_server.url}/estimate", files=frame.parts(objects=frame.object_ids), timeout=60).json()
-              for _ in range(2)]
+    bodies = [
+        httpx.post(f"{service_server.url}/estimate", files=frame.parts(objects=frame.object_ids), timeout=60).json() for _ in range(2)
+    ]
     httpx.post(f"{service_server.url}/estimate", content=b"{}", headers={"content-type": "application/json"})
     after = service_server.metrics()
 
@@ -212,9 +213,7 @@ def test_python_clients(service_server, rendered_frames):
 
     async def run_async() -> list[int]:
         async with AsyncPoseClient(service_server.url) as client:
-            results = await asyncio.gather(
-                *(client.estimate(frame.rgb, frame.depth, frame.K, objects=frame.object_ids) for _ in range(3))
-            )
+            results = await asyncio.gather(*(client.estimate(frame.rgb, frame.depth, frame.K, objects=frame.object_ids) for _ in range(3)))
             return [len(r.poses) for r in results]
 
     counts = asyncio.run(run_async())
@@ -225,15 +224,34 @@ def test_client_cli_table_and_overlay(service_server, rendered_frames, tmp_path)
     frame = rendered_frames[0]
     (tmp_path / "rgb.png").write_bytes(frame.rgb_png)
     (tmp_path / "depth.png").write_bytes(frame.depth_png)
-    (tmp_path / "camera.json").write_text(json.dumps({"fx": frame.K[0, 0], "fy": frame.K[1, 1], "cx": frame.K[0, 2],
-                                                      "cy": frame.K[1, 2], "depth_scale": 1.0}))
+    (tmp_path / "camera.json").write_text(
+        json.dumps({"fx": frame.K[0, 0], "fy": frame.K[1, 1], "cx": frame.K[0, 2], "cy": frame.K[1, 2], "depth_scale": 1.0})
+    )
     overlay = tmp_path / "overlay.png"
     ids = ",".join(map(str, frame.object_ids))
     run = subprocess.run(
-        [sys.executable, "-m", "service.client", "--url", service_server.url, "estimate", "--rgb", str(tmp_path / "rgb.png"),
-         "--depth", str(tmp_path / "depth.png"), "--intrinsics", str(tmp_path / "camera.json"), "--objects", ids,
-         "--overlay", str(overlay)],
-        cwd=REPO, capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "service.client",
+            "--url",
+            service_server.url,
+            "estimate",
+            "--rgb",
+            str(tmp_path / "rgb.png"),
+            "--depth",
+            str(tmp_path / "depth.png"),
+            "--intrinsics",
+            str(tmp_path / "camera.json"),
+            "--objects",
+            ids,
+            "--overlay",
+            str(overlay),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert run.returncode == 0, run.stderr
     lines = run.stdout.splitlines()

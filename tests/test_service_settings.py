@@ -50,8 +50,17 @@ def test_environment_and_cli_precedence(clean_env):
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"device": "gpu"}, {"model": "bad name@x"}, {"model": "lmo@"}, {"queue_size": 0}, {"max_body_bytes": 10},
-     {"port": 70000}, {"log_level": "loud"}, {"estimator": {"ransac_iterations": 1}}, {"unknown_knob": 1}],
+    [
+        {"device": "gpu"},
+        {"model": "bad name@x"},
+        {"model": "lmo@"},
+        {"queue_size": 0},
+        {"max_body_bytes": 10},
+        {"port": 70000},
+        {"log_level": "loud"},
+        {"estimator": {"ransac_iterations": 1}},
+        {"unknown_knob": 1},
+    ],
 )
 def test_invalid_settings_are_refused(clean_env, kwargs):
     with pytest.raises(ValidationError):
@@ -78,7 +87,11 @@ def test_process_serves_and_shuts_down_gracefully(model_store_root, rendered_fra
     env.update(POSE_MODEL_STORE=str(model_store_root), POSE_ESTIMATOR__RANSAC_ITERATIONS="200", POSE_CPU_THREADS="1")
     proc = subprocess.Popen(
         [sys.executable, "-m", "service", "--port", str(port), "--device", "cpu", "--reload-poll-s", "0"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     url = f"http://127.0.0.1:{port}"
     try:

@@ -85,7 +85,9 @@ def test_parse_text_parts():
         parse_intrinsics(_part("intrinsics", '{"K": [[500, 1, 320], [0, 510, 240], [0, 0, 1]]}'))
     assert parse_objects(_part("objects", '[5, "can", "5", 1]')) == [5, "can", 1]
     assert parse_objects(_part("objects", '"ape"')) == ["ape"]
-    assert parse_detections(_part("detections", '[{"object_id": "can", "bbox": [1, 2, 3, 4]}]'), max_detections=4) == [("can", (1.0, 2.0, 3.0, 4.0))]
+    assert parse_detections(_part("detections", '[{"object_id": "can", "bbox": [1, 2, 3, 4]}]'), max_detections=4) == [
+        ("can", (1.0, 2.0, 3.0, 4.0))
+    ]
 
 
 def test_decode_estimate_reports_cheap_errors_first():
@@ -146,3 +148,18 @@ def test_model_info_keeps_one_label_set():
     metrics.set_model("lmo", "2", ("lmo", "1"))
     text = metrics.render().decode()
     assert 'pose_model_info{name="lmo",version="2"} 1.0' in text and 'version="1"' not in text
+
+
+def test_the_stage_names_are_the_ones_metrics_and_the_schema_know() -> None:
+    """fcgf6d.frames.ESTIMATE_STAGES is the one list: every stage is a `timings_ms` field of the
+    response schema and a label the stage histogram is created with."""
+    from fcgf6d.frames import ESTIMATE_STAGES, SOLVE_STAGES
+    from service.metrics import STAGES
+    from service.schemas import Timings
+
+    assert set(SOLVE_STAGES) <= set(ESTIMATE_STAGES)
+    assert set(ESTIMATE_STAGES) <= set(Timings.model_fields), set(ESTIMATE_STAGES) - set(Timings.model_fields)
+    assert STAGES == ("decode", *ESTIMATE_STAGES)
+    exposed = ServiceMetrics().render().decode()
+    for stage in STAGES:
+        assert f'pose_stage_duration_seconds_count{{stage="{stage}"}}' in exposed, stage

@@ -39,9 +39,7 @@ def conv_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -
     return request.param
 
 
-def random_sparse(
-    seed: int, channels: int, grid: int = GRID, occupancy: float = 0.3
-) -> tuple[SparseTensor, torch.Tensor]:
+def random_sparse(seed: int, channels: int, grid: int = GRID, occupancy: float = 0.3) -> tuple[SparseTensor, torch.Tensor]:
     """A random sparse grid in [0, grid)^3 (shuffled rows) and its dense (1, C, g, g, g) twin."""
     gen = torch.Generator().manual_seed(seed)
     mask = torch.rand((grid, grid, grid), generator=gen) < occupancy
@@ -73,9 +71,7 @@ def to_dense_weight_transposed(weight: torch.Tensor) -> torch.Tensor:
 
 
 def test_keys_roundtrip_and_order() -> None:
-    coords = torch.tensor(
-        [[0, -3, 5, 7], [2, COORD_MIN, COORD_MAX, 0], [1, 0, 0, -1]], dtype=torch.int32
-    )
+    coords = torch.tensor([[0, -3, 5, 7], [2, COORD_MIN, COORD_MAX, 0], [1, 0, 0, -1]], dtype=torch.int32)
     keys = pack_keys(coords)
     assert torch.equal(unpack_keys(keys), coords)
     assert torch.equal(torch.argsort(keys), torch.tensor([0, 2, 1]))

@@ -26,9 +26,12 @@ LMO = LMO_MODELS
 
 
 def small_config(**layout: object) -> SynthConfig:
-    return SynthConfig(camera=CameraConfig().scaled(160, 120), frames_per_scene=2,
-                       layout=LayoutConfig(objects_per_scene=(3, 5), **layout),
-                       view=ViewConfig(distance_mm=(400.0, 800.0)))
+    return SynthConfig(
+        camera=CameraConfig().scaled(160, 120),
+        frames_per_scene=2,
+        layout=LayoutConfig(objects_per_scene=(3, 5), **layout),
+        view=ViewConfig(distance_mm=(400.0, 800.0)),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +40,7 @@ def catalogue():
 
 
 def tree_hash(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_config_rejects_bad_values() -> None:
@@ -166,8 +168,27 @@ def test_split_is_deterministic_and_complete(tmp_path: Path) -> None:
 def test_cli_renders_a_split(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg_path = tmp_path / "cfg.json"
     cfg_path.write_text(json.dumps({"layout": {"objects_per_scene": [2, 3], "distractors_per_scene": [0, 1]}}))
-    rc = synth_main(["--models", str(LMO), "--out", str(tmp_path / "s"), "--scenes", "1", "--frames-per-scene", "1",
-                     "--seed", "0", "--objects", "1,9", "--size", "96x72", "--config", str(cfg_path), "--no-progress"])
+    rc = synth_main(
+        [
+            "--models",
+            str(LMO),
+            "--out",
+            str(tmp_path / "s"),
+            "--scenes",
+            "1",
+            "--frames-per-scene",
+            "1",
+            "--seed",
+            "0",
+            "--objects",
+            "1,9",
+            "--size",
+            "96x72",
+            "--config",
+            str(cfg_path),
+            "--no-progress",
+        ]
+    )
     assert rc == 0 and "wrote 1 frames" in capsys.readouterr().out
     manifest = json.loads((tmp_path / "s" / "manifest.json").read_text())
     assert manifest["config"]["camera"]["width"] == 96 and manifest["config"]["layout"]["objects_per_scene"] == [2, 3]

@@ -36,8 +36,7 @@ def _records(run_dir: Path, kind: str) -> list[dict[str, Any]]:
 @pytest.mark.slow
 def test_training_lowers_the_loss_and_raises_the_correct_match_share(tiny_samples: Path, tmp_path: Path) -> None:
     torch.set_num_threads(1)
-    cfg = tiny_config(tiny_samples, max_steps=120, log__log_every=20, log__val_pairs=16,
-                      log__val_whole_scene=True)
+    cfg = tiny_config(tiny_samples, max_steps=120, log__log_every=20, log__val_pairs=16, log__val_whole_scene=True)
     result = run_training(cfg, tmp_path / "run")
     train_log, val_log = _records(result.run_dir, "train"), _records(result.run_dir, "val")
     assert result.step == 120 and [r["step"] for r in val_log] == [0, 120]
@@ -57,8 +56,7 @@ def test_training_lowers_the_loss_and_raises_the_correct_match_share(tiny_sample
 @pytest.mark.slow
 def test_hardest_contrastive_trains_too(tiny_samples: Path, tmp_path: Path) -> None:
     torch.set_num_threads(1)
-    cfg = tiny_config(tiny_samples, max_steps=15, loss__kind="hardest_contrastive",
-                      model__normalize_features=False, optim__lr=1e-3)
+    cfg = tiny_config(tiny_samples, max_steps=15, loss__kind="hardest_contrastive", model__normalize_features=False, optim__lr=1e-3)
     result = run_training(cfg, tmp_path / "run")
     train_log = _records(result.run_dir, "train")
     assert train_log[-1]["loss"] < train_log[0]["loss"]
@@ -68,8 +66,9 @@ def test_hardest_contrastive_trains_too(tiny_samples: Path, tmp_path: Path) -> N
 @pytest.mark.slow
 def test_resume_continues_from_the_saved_step(tiny_samples: Path, tmp_path: Path) -> None:
     torch.set_num_threads(1)
-    cfg = tiny_config(tiny_samples, max_steps=6, log__checkpoint_every=3, data__val_dir=None,
-                      augment__random_erasing=True, optim__optimizer="adam")
+    cfg = tiny_config(
+        tiny_samples, max_steps=6, log__checkpoint_every=3, data__val_dir=None, augment__random_erasing=True, optim__optimizer="adam"
+    )
     straight = run_training(cfg, tmp_path / "straight")
     first = run_training(cfg, tmp_path / "split", max_steps=3)
     assert first.step == 3 and latest_checkpoint(tmp_path / "split") is not None
@@ -85,31 +84,35 @@ def test_resume_continues_from_the_saved_step(tiny_samples: Path, tmp_path: Path
     assert straight.step == 6
 
 
-def test_warm_start_loads_the_given_weights_and_refuses_another_architecture(
-    tiny_samples: Path, tmp_path: Path
-) -> None:
+def test_warm_start_loads_the_given_weights_and_refuses_another_architecture(tiny_samples: Path, tmp_path: Path) -> None:
     torch.set_num_threads(1)
     cfg = tiny_config(tiny_samples, max_steps=2, data__val_dir=None)
     source = run_training(cfg, tmp_path / "source")
     # Zero steps of a warm-started run: its deliverables are exactly the source's weights.
-    warm_cfg = tiny_config(tiny_samples, max_steps=2, data__val_dir=None, seed=7,
-                           model__init_from=str(source.run_dir))
+    warm_cfg = tiny_config(tiny_samples, max_steps=2, data__val_dir=None, seed=7, model__init_from=str(source.run_dir))
     warm = run_training(warm_cfg, tmp_path / "warm", max_steps=0)
-    cold = run_training(tiny_config(tiny_samples, max_steps=2, data__val_dir=None, seed=7),
-                        tmp_path / "cold", max_steps=0)
+    cold = run_training(tiny_config(tiny_samples, max_steps=2, data__val_dir=None, seed=7), tmp_path / "cold", max_steps=0)
     for name in ("scene_net", "object_net"):
         a = load_file(str(source.run_dir / f"{name}.safetensors"))
         b = load_file(str(warm.run_dir / f"{name}.safetensors"))
         c = load_file(str(cold.run_dir / f"{name}.safetensors"))
         assert all(torch.equal(a[k], b[k]) for k in a)
         assert not all(torch.equal(a[k], c[k]) for k in a)  # seed 7 alone gives other weights
-    wider = tiny_config(tiny_samples, max_steps=2, data__val_dir=None, model__init_from=str(source.run_dir),
-                        model__net__out_channels=cfg.model.net.out_channels * 2)
+    wider = tiny_config(
+        tiny_samples,
+        max_steps=2,
+        data__val_dir=None,
+        model__init_from=str(source.run_dir),
+        model__net__out_channels=cfg.model.net.out_channels * 2,
+    )
     with pytest.raises(ValueError, match="does not fit model.net"):
         run_training(wider, tmp_path / "wider", max_steps=0)
     with pytest.raises(FileNotFoundError, match="init_from"):
-        run_training(tiny_config(tiny_samples, max_steps=2, data__val_dir=None,
-                                 model__init_from=str(tmp_path / "nowhere")), tmp_path / "x", max_steps=0)
+        run_training(
+            tiny_config(tiny_samples, max_steps=2, data__val_dir=None, model__init_from=str(tmp_path / "nowhere")),
+            tmp_path / "x",
+            max_steps=0,
+        )
 
 
 def test_learning_rate_schedules() -> None:
@@ -143,8 +146,7 @@ def test_pairs_are_cropped_seeded_and_mined_within_tau_p(tiny_samples: Path) -> 
     from fcgf6d.geometry import transform_points
     from training.data import DrawKey, PairDataset
 
-    cfg = tiny_config(tiny_samples, augment__random_erasing=True, augment__erase_prob=1.0,
-                      data__use_rgb=False)
+    cfg = tiny_config(tiny_samples, augment__random_erasing=True, augment__erase_prob=1.0, data__use_rgb=False)
     ds = PairDataset(tiny_samples, cfg, seed=5)
     key = DrawKey(0, epoch=2, step=7)
     a, b, c = ds[key], ds[key], ds[DrawKey(0, epoch=3, step=7)]

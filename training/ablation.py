@@ -25,11 +25,12 @@ HC_PAPER = ["loss.kind=hardest_contrastive", "model.normalize_features=false", "
 
 # name -> (description, --set overrides on top of demo.yaml)
 VARIANTS: dict[str, tuple[str, list[str]]] = {
-    "A_infonce_matched": ("InfoNCE over the matched voxels only (no extra scene negatives)",
-                          ["loss.infonce_scene_negatives=0"]),
+    "A_infonce_matched": ("InfoNCE over the matched voxels only (no extra scene negatives)", ["loss.infonce_scene_negatives=0"]),
     "B_hc_paper": ("paper loss: hardest contrastive, raw features, margins 0.1 / 10, lr 1e-3", HC_PAPER),
-    "C_hc_norm_both": ("hardest contrastive, normalised, margins 0.1 / 1.4, within+cross negatives",
-                       ["loss.kind=hardest_contrastive", "loss.neg_margin=1.4", "loss.negatives=both"]),
+    "C_hc_norm_both": (
+        "hardest contrastive, normalised, margins 0.1 / 1.4, within+cross negatives",
+        ["loss.kind=hardest_contrastive", "loss.neg_margin=1.4", "loss.negatives=both"],
+    ),
     "E_demo": ("demo.yaml: crops, InfoNCE (T 0.1) + 1,024 scene negatives, normalised, batch 4", []),
     "D_geometry_only": ("E without RGB (constant input)", ["data.use_rgb=false"]),
     "F_batch8": ("E with batch 8", ["batch_size=8"]),
@@ -41,23 +42,37 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "L_shared": ("E with one shared network", ["model.shared_weights=true"]),
     "M_temp05": ("E with temperature 0.05", ["loss.temperature=0.05"]),
     "N_lr5e3": ("E with lr 5e-3", ["optim.lr=5e-3"]),
-    "O_no_aug": ("E without colour jitter and random erasing",
-                 ["augment.color_jitter=false", "augment.random_erasing=false"]),
+    "O_no_aug": ("E without colour jitter and random erasing", ["augment.color_jitter=false", "augment.random_erasing=false"]),
     "P_tau4": ("E with tau_P 4 mm (the paper's, at Q 5 mm)", ["mining.tau_p_mm=4.0"]),
     "Q_scene_neg4096": ("E with 4,096 scene negatives", ["loss.infonce_scene_negatives=4096"]),
     "R_hc_both_raw": ("paper loss with within+cross negatives", HC_PAPER + ["loss.negatives=both"]),
     "S_safety_off": ("E without the safety radius (only identical voxels masked)", ["mining.safety=off"]),
 }
 
-COMMON = ["optim.schedule=constant", "log.val_every=100", "log.val_pairs=32", "log.progress_bar=false",
-          "log.checkpoint_every=100000", "log.tensorboard=false"]
+COMMON = [
+    "optim.schedule=constant",
+    "log.val_every=100",
+    "log.val_pairs=32",
+    "log.progress_bar=false",
+    "log.checkpoint_every=100000",
+    "log.tensorboard=false",
+]
 
 
 def _launch(name: str, args: argparse.Namespace) -> subprocess.Popen[bytes]:
     _, overrides = VARIANTS[name]
     sets = COMMON + [f"data.train_dir={args.train}", f"data.val_dir={args.val}"] + overrides
-    cmd = [sys.executable, "-m", "training.train", "--config", str(args.config),
-           "--run-dir", str(args.out / name), "--max-steps", str(args.steps)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "training.train",
+        "--config",
+        str(args.config),
+        "--run-dir",
+        str(args.out / name),
+        "--max-steps",
+        str(args.steps),
+    ]
     for item in sets:
         cmd += ["--set", item]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -100,14 +115,16 @@ def table(root: Path) -> str:
     """Markdown table of every run folder under `root` (shares in %)."""
     rows = [summarize(p) for p in sorted(root.iterdir()) if (p / "train_log.jsonl").is_file()]
     steps = sorted({s for r in rows for s in r["shares"]})
-    head = ("| run | chance | " + " | ".join(f"share @ {s}" for s in steps)
-            + " | loss first -> last | CPU s/step |")
+    head = "| run | chance | " + " | ".join(f"share @ {s}" for s in steps) + " | loss first -> last | CPU s/step |"
     lines = [head, "|" + "---|" * (len(steps) + 4)]
     for r in rows:
         cells = [f"{100 * r['shares'][s]:.2f} %" if s in r["shares"] else "" for s in steps]
         cpu = "n/a" if r["cpu_s_per_step"] is None else f"{r['cpu_s_per_step']:.2f}"
-        lines.append(f"| {r['name']} | {100 * r['chance']:.2f} % | " + " | ".join(cells)
-                     + f" | {r['first_loss']:.3g} -> {r['last_loss']:.3g} | {cpu} |")
+        lines.append(
+            f"| {r['name']} | {100 * r['chance']:.2f} % | "
+            + " | ".join(cells)
+            + f" | {r['first_loss']:.3g} -> {r['last_loss']:.3g} | {cpu} |"
+        )
     return "\n".join(lines)
 
 

@@ -101,9 +101,7 @@ def color_jitter(
     return out.astype(np.float32, copy=False)
 
 
-def erasing_centre(
-    positives: np.ndarray, scene_points_mm: np.ndarray, rng: np.random.Generator
-) -> np.ndarray | None:
+def erasing_centre(positives: np.ndarray, scene_points_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
     """The centre of a random erasing: the scene point matched to a random object point.
 
     Args:

@@ -31,9 +31,7 @@ def _cloud_with_fpfh(
         cloud.normals = o3d.utility.Vector3dVector(-np.asarray(cloud.normals))
     else:
         cloud.orient_normals_towards_camera_location(np.zeros(3))
-    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel_mm, max_nn=100)
-    )
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel_mm, max_nn=100))
     return cloud, fpfh
 
 
@@ -62,13 +60,23 @@ def fpfh_pose(
     target, target_fpfh = _cloud_with_fpfh(scene_points_mm, voxel_mm, outwards=False)
     distance = 1.5 * voxel_mm
     result = reg.registration_ransac_based_on_feature_matching(
-        source, target, source_fpfh, target_fpfh, True, distance,
-        reg.TransformationEstimationPointToPoint(False), 3,
+        source,
+        target,
+        source_fpfh,
+        target_fpfh,
+        True,
+        distance,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
         reg.RANSACConvergenceCriteria(max_iterations, 0.999),
     )
     icp = reg.registration_icp(
-        source, target, 2.0 * voxel_mm, result.transformation, reg.TransformationEstimationPointToPlane(),
+        source,
+        target,
+        2.0 * voxel_mm,
+        result.transformation,
+        reg.TransformationEstimationPointToPlane(),
         reg.ICPConvergenceCriteria(max_iteration=30),
     )
     T = np.asarray(icp.transformation)

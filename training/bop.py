@@ -106,8 +106,15 @@ class BopSplit:
         scene_ids: read only these scenes.
     """
 
-    def __init__(self, root: str | Path, obj_ids: Sequence[int] | None = None, min_visib_fract: float = 0.0,
-                 keep_empty: bool = False, load_masks: bool = True, scene_ids: Sequence[int] | None = None):
+    def __init__(
+        self,
+        root: str | Path,
+        obj_ids: Sequence[int] | None = None,
+        min_visib_fract: float = 0.0,
+        keep_empty: bool = False,
+        load_masks: bool = True,
+        scene_ids: Sequence[int] | None = None,
+    ):
         self.root = Path(root)
         if not self.root.is_dir():
             raise BopFormatError(f"{self.root}: split folder not found")
@@ -150,9 +157,16 @@ class BopSplit:
                 visib = float(info[idx].get("visib_fract", np.nan)) if info is not None else float("nan")
                 if (wanted is not None and obj_id not in wanted) or (min_visib > 0 and not visib >= min_visib):
                     continue
-                kept.append({"obj_id": obj_id, "R": _array(entry, "cam_R_m2c", (3, 3), gt_path, where),
-                             "t": _array(entry, "cam_t_m2c", (3,), gt_path, where), "visib_fract": visib,
-                             "gt_index": idx, "bbox_visib": info[idx].get("bbox_visib") if info is not None else None})
+                kept.append(
+                    {
+                        "obj_id": obj_id,
+                        "R": _array(entry, "cam_R_m2c", (3, 3), gt_path, where),
+                        "t": _array(entry, "cam_t_m2c", (3,), gt_path, where),
+                        "visib_fract": visib,
+                        "gt_index": idx,
+                        "bbox_visib": info[idx].get("bbox_visib") if info is not None else None,
+                    }
+                )
             if kept or keep_empty:
                 self._frames.append(_Frame(scene_id, int(key), K, depth_scale, kept))
 
@@ -196,10 +210,10 @@ class BopSplit:
                 mask = _imread(mask_path, cv2.IMREAD_GRAYSCALE) > 0
                 if mask.shape != depth.shape:
                     raise BopFormatError(f"{mask_path}: mask {mask.shape} does not match the depth {depth.shape}")
-            instances.append(BopInstance(g["obj_id"], g["R"].copy(), g["t"].copy(), mask, g["visib_fract"],
-                                         g["gt_index"], g["bbox_visib"]))
-        return BopSample(frame.scene_id, frame.im_id, rgb, depth.astype(np.float32) * np.float32(frame.depth_scale),
-                         frame.K.copy(), instances)
+            instances.append(BopInstance(g["obj_id"], g["R"].copy(), g["t"].copy(), mask, g["visib_fract"], g["gt_index"], g["bbox_visib"]))
+        return BopSample(
+            frame.scene_id, frame.im_id, rgb, depth.astype(np.float32) * np.float32(frame.depth_scale), frame.K.copy(), instances
+        )
 
     def load(self, scene_id: int, im_id: int) -> BopSample:
         """Load a frame by its BOP ids."""
@@ -217,9 +231,14 @@ class BopSplit:
         """Counts of the index (no images read): scenes, frames, instances per object, visibility."""
         per_obj = Counter(g["obj_id"] for f in self._frames for g in f.gt)
         visib = np.array([g["visib_fract"] for f in self._frames for g in f.gt], np.float64)
-        return {"root": str(self.root), "scenes": len({f.scene_id for f in self._frames}), "frames": len(self),
-                "instances": int(sum(per_obj.values())), "instances_per_object": {str(k): per_obj[k] for k in sorted(per_obj)},
-                "mean_visib_fract": float(np.nanmean(visib)) if visib.size and np.isfinite(visib).any() else None}
+        return {
+            "root": str(self.root),
+            "scenes": len({f.scene_id for f in self._frames}),
+            "frames": len(self),
+            "instances": int(sum(per_obj.values())),
+            "instances_per_object": {str(k): per_obj[k] for k in sorted(per_obj)},
+            "mean_visib_fract": float(np.nanmean(visib)) if visib.size and np.isfinite(visib).any() else None,
+        }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -235,11 +254,17 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(min(args.read, len(split))):
         s = split[i]
         valid = s.depth_mm[s.depth_mm > 0]
-        summary.setdefault("loaded", []).append({
-            "scene_id": s.scene_id, "im_id": s.im_id, "size": list(s.rgb.shape[:2]),
-            "depth_valid_fract": round(float(valid.size / s.depth_mm.size), 4),
-            "depth_range_mm": [float(valid.min()), float(valid.max())] if valid.size else None,
-            "fx": float(s.K[0, 0]), "instances": len(s.instances)})
+        summary.setdefault("loaded", []).append(
+            {
+                "scene_id": s.scene_id,
+                "im_id": s.im_id,
+                "size": list(s.rgb.shape[:2]),
+                "depth_valid_fract": round(float(valid.size / s.depth_mm.size), 4),
+                "depth_range_mm": [float(valid.min()), float(valid.max())] if valid.size else None,
+                "fx": float(s.K[0, 0]),
+                "instances": len(s.instances),
+            }
+        )
     print(json.dumps(summary, indent=2))
     return 0
 

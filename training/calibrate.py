@@ -61,8 +61,10 @@ def _is_right(bundle: ModelBundle, obj_id: int, R: np.ndarray, t: np.ndarray, tr
     entry = bundle.objects[obj_id]
     points = entry.points_mm.cpu().numpy().astype(np.float64)
     return any(
-        add_or_adds(points, np.asarray(i.R, np.float64), np.asarray(i.t, np.float64).reshape(3), R, t, entry.symmetric) < 0.1 * entry.diameter_mm
-        for i in truths if i.obj_id == obj_id
+        add_or_adds(points, np.asarray(i.R, np.float64), np.asarray(i.t, np.float64).reshape(3), R, t, entry.symmetric)
+        < 0.1 * entry.diameter_mm
+        for i in truths
+        if i.obj_id == obj_id
     )
 
 
@@ -94,7 +96,7 @@ def _frame_boxes(sample: Any, bundle: ModelBundle, rng: np.random.Generator, min
     for _ in range(2 if visible else 0):
         _, (_, _, bw, bh) = visible[int(rng.integers(len(visible)))]
         x, y = rng.uniform(0, w - bw), rng.uniform(0, h - bh)
-        if occupied[int(y):int(y + bh), int(x):int(x + bw)].mean() < 0.1:
+        if occupied[int(y) : int(y + bh), int(x) : int(x + bw)].mean() < 0.1:
             obj = int(rng.choice(sorted(set(bundle.objects) - present) or sorted(bundle.objects)))
             requests.append(("clutter_box", Detection(obj, (float(x), float(y), float(bw), float(bh)))))
     return requests
@@ -111,9 +113,7 @@ def _boxed_poses(estimator: PoseEstimator, scene: Any, feats: Any, det: Detectio
     return poses
 
 
-def cached_samples(
-    estimator: PoseEstimator, split: str | Path, seed: int, max_frames: int | None, cache: Path | None
-) -> list[Sample]:
+def cached_samples(estimator: PoseEstimator, split: str | Path, seed: int, max_frames: int | None, cache: Path | None) -> list[Sample]:
     """`collect_samples`, kept in `cache` (one JSON file per model, split, seed and frame count)
     so that a second run, or a refit, does not collect again."""
     if cache is None:
@@ -129,7 +129,11 @@ def cached_samples(
 
 
 def collect_samples(
-    estimator: PoseEstimator, split: str | Path, seed: int, max_frames: int | None = None, min_visib: float = 0.1,
+    estimator: PoseEstimator,
+    split: str | Path,
+    seed: int,
+    max_frames: int | None = None,
+    min_visib: float = 0.1,
     kinds: Iterable[str] = SAMPLE_KINDS,
 ) -> list[Sample]:
     """The poses the estimator returns on a BOP split for each request kind, labelled."""
@@ -168,9 +172,14 @@ def score_samples(model: ConfidenceModel, samples: list[Sample], threshold: floa
     out["recall"] = float((p[y] >= threshold).mean()) if y.any() else None
     out["false_positive_rate"] = float((p[~y] >= threshold).mean()) if (~y).any() else None
     out["per_kind"] = {
-        kind: {"samples": int(m.sum()), "right": int(y[m].sum()), "confident_wrong": int(((p >= threshold) & ~y & m).sum()),
-               "confident_right": int(((p >= threshold) & y & m).sum())}
-        for kind in SAMPLE_KINDS if (m := np.array([s.kind == kind for s in samples])).any()
+        kind: {
+            "samples": int(m.sum()),
+            "right": int(y[m].sum()),
+            "confident_wrong": int(((p >= threshold) & ~y & m).sum()),
+            "confident_right": int(((p >= threshold) & y & m).sum()),
+        }
+        for kind in SAMPLE_KINDS
+        if (m := np.array([s.kind == kind for s in samples])).any()
     }
     return out
 
@@ -223,9 +232,16 @@ def real_negative_report(estimator: PoseEstimator, split: str | Path, threshold:
 
 
 def calibrate(
-    bundle: ModelBundle, splits: list[str | Path], seed: int, eval_split: str | Path | None = None,
-    real_negatives: str | Path | None = None, max_frames: int | None = None, feature_names: tuple[str, ...] = FEATURE_NAMES,
-    eval_max_frames: int | None = None, samples_out: dict[str, list[Sample]] | None = None, cache: Path | None = None,
+    bundle: ModelBundle,
+    splits: list[str | Path],
+    seed: int,
+    eval_split: str | Path | None = None,
+    real_negatives: str | Path | None = None,
+    max_frames: int | None = None,
+    feature_names: tuple[str, ...] = FEATURE_NAMES,
+    eval_max_frames: int | None = None,
+    samples_out: dict[str, list[Sample]] | None = None,
+    cache: Path | None = None,
 ) -> dict[str, Any]:
     """Fit the confidence on `splits` (never the test split) and report it: the manifest's
     `confidence` section ({"model", "threshold", "calibration"}). `samples_out`, when given,
@@ -280,8 +296,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     samples: dict[str, list[Sample]] = {}
     section = calibrate(
-        bundle, args.split, args.seed, args.eval_split, args.real_negatives, args.max_frames, eval_max_frames=args.eval_max_frames,
-        samples_out=samples, cache=args.cache,
+        bundle,
+        args.split,
+        args.seed,
+        args.eval_split,
+        args.real_negatives,
+        args.max_frames,
+        eval_max_frames=args.eval_max_frames,
+        samples_out=samples,
+        cache=args.cache,
     )
     if args.samples:
         Path(args.samples).write_text(json.dumps({k: [asdict(s) for s in v] for k, v in samples.items()}))

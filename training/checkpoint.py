@@ -125,9 +125,7 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return folder if (folder / "state.json").is_file() else None
 
 
-def load_checkpoint(
-    folder: Path, model: FeaturePair, optimizer: torch.optim.Optimizer | None, device: torch.device
-) -> dict[str, Any]:
+def load_checkpoint(folder: Path, model: FeaturePair, optimizer: torch.optim.Optimizer | None, device: torch.device) -> dict[str, Any]:
     """Restore model (and optimiser) state in place; returns `state.json`."""
     state = json.loads((folder / "state.json").read_text())
     model.load_state_dict(load_file(str(folder / "model.safetensors"), device=str(device)))

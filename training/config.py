@@ -38,16 +38,12 @@ class DataConfig(_Section):
     train_dir: Path = Field(description="folder written by `python -m training.samples`")
     val_dir: Path | None = Field(None, description="held-out samples for the correct-match share")
     voxel_mm: float = Field(2.0, gt=0, description="Q")
-    scene_points: int = Field(
-        50_000, ge=1, description="V_S, voxels kept after voxelising (as the service samples them)"
-    )
+    scene_points: int = Field(50_000, ge=1, description="V_S, voxels kept after voxelising (as the service samples them)")
     object_points: int = Field(4_096, ge=1, description="V_O, points sampled from the surface pool")
     use_rgb: bool = Field(True, description="RGB input features; False feeds a constant 1")
     crop: bool = Field(False, description="keep scene voxels near the object (detection prior)")
     crop_factor: float = Field(0.75, gt=0, description="crop radius = factor x object diameter")
-    crop_factor_start: float | None = Field(
-        None, gt=0, description="curriculum: crop factor at step 0, moved linearly to crop_factor"
-    )
+    crop_factor_start: float | None = Field(None, gt=0, description="curriculum: crop factor at step 0, moved linearly to crop_factor")
     curriculum_steps: int = Field(0, ge=0, description="steps of the crop curriculum")
     min_visib_fract: float = Field(0.1, ge=0, le=1, description="skip instances less visible")
     min_visible_points: int = Field(100, ge=1, description="skip instances with fewer mask points")
@@ -107,14 +103,11 @@ class LossConfig(_Section):
     )
     scene_candidates: int = Field(10_000, ge=1, description="random scene voxels searched for negatives")
     temperature: float = Field(0.1, gt=0, description="InfoNCE temperature")
-    infonce_scene_negatives: int = Field(
-        0, ge=0, description="InfoNCE: extra random scene voxels as object->scene negatives"
-    )
+    infonce_scene_negatives: int = Field(0, ge=0, description="InfoNCE: extra random scene voxels as object->scene negatives")
     infonce_object_negatives: int = Field(
         0,
         ge=0,
-        description="InfoNCE: extra random object voxels (matched or not, e.g. the hidden side) as "
-        "scene->object negatives",
+        description="InfoNCE: extra random object voxels (matched or not, e.g. the hidden side) as scene->object negatives",
     )
     chunk_elements: int = Field(1 << 22, ge=1024, description="distance-matrix elements held at once")
 
@@ -174,9 +167,7 @@ class LogConfig(_Section):
     val_every: int = Field(200, ge=1)
     val_pairs: int = Field(16, ge=1, description="held-out pairs scored each validation")
     val_seed: int = Field(1234, description="fixed sampling of the validation pairs")
-    val_whole_scene: bool = Field(
-        False, description="with crop training, also score the same pairs on whole scenes"
-    )
+    val_whole_scene: bool = Field(False, description="with crop training, also score the same pairs on whole scenes")
     checkpoint_every: int = Field(500, ge=1)
     tensorboard: bool = Field(True, description="also write TensorBoard scalars when installed")
     progress_bar: bool = True

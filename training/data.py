@@ -127,8 +127,7 @@ def make_pair(
     if augment and a.random_erasing and positives.shape[0] and rng.random() < a.erase_prob:
         centre = erasing_centre(positives, scene_pts, rng)
         keep = erase_around(scene_pts, centre, a.erase_radius_mm)
-        scene_pts, scene_cols, scene_coords, on_instance = (
-            scene_pts[keep], scene_cols[keep], scene_coords[keep], on_instance[keep])
+        scene_pts, scene_cols, scene_coords, on_instance = (scene_pts[keep], scene_cols[keep], scene_coords[keep], on_instance[keep])
         positives = mine_positives(obj_cam, scene_pts, on_instance, m.tau_p_mm, m.max_positives, rng)
 
     scene_diameter = cloud_diameter(scene_pts) if m.safety == "scene" else 0.0
@@ -232,16 +231,12 @@ class InfiniteDrawSampler(Sampler[DrawKey]):
         start_step: first step to produce (resume): the stream skips what earlier steps used.
     """
 
-    def __init__(
-        self, n_items: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1, start_step: int = 0
-    ) -> None:
+    def __init__(self, n_items: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1, start_step: int = 0) -> None:
         self.n_items, self.batch_size, self.seed = n_items, batch_size, seed
         self.rank, self.world_size, self.start_step = rank, world_size, start_step
 
     def __iter__(self) -> Iterator[DrawKey]:
-        sampler = DistributedSampler(
-            range(self.n_items), num_replicas=self.world_size, rank=self.rank, shuffle=True, seed=self.seed
-        )
+        sampler = DistributedSampler(range(self.n_items), num_replicas=self.world_size, rank=self.rank, shuffle=True, seed=self.seed)
         per_epoch = len(sampler)
         draw = self.start_step * self.batch_size
         epoch, offset = divmod(draw, per_epoch)

@@ -48,16 +48,18 @@ def failure_rows(bundle: ModelBundle, records: list[PoseRecord], threshold: floa
     for oid in sorted({r.obj_id for r in records}) + [None]:
         mine = [r for r in records if oid is None or r.obj_id == oid]
         bad = [r for r in mine if not r.success]
-        rows.append({
-            "object": bundle.objects[oid].name if oid is not None else "all",
-            "instances": len(mine),
-            "failures": len(bad),
-            "gross": sum(_error_d(bundle, r) >= GROSS for r in bad),
-            "visib < 0.7": sum(r.visib_fract < 0.7 for r in bad),
-            "confident": sum(r.confidence >= threshold for r in bad),
-            f"rre > {FLIP_DEG:.0f}": sum(r.found and r.rre_deg > FLIP_DEG for r in bad),
-            "not found": sum(not r.found for r in bad),
-        })
+        rows.append(
+            {
+                "object": bundle.objects[oid].name if oid is not None else "all",
+                "instances": len(mine),
+                "failures": len(bad),
+                "gross": sum(_error_d(bundle, r) >= GROSS for r in bad),
+                "visib < 0.7": sum(r.visib_fract < 0.7 for r in bad),
+                "confident": sum(r.confidence >= threshold for r in bad),
+                f"rre > {FLIP_DEG:.0f}": sum(r.found and r.rre_deg > FLIP_DEG for r in bad),
+                "not found": sum(not r.found for r in bad),
+            }
+        )
     return rows
 
 
@@ -78,10 +80,15 @@ class VariantComparison:
     def rows(self) -> list[dict[str, Any]]:
         """One row per run, then the retry policy and the oracle."""
         doubtful = self.confidence[0] < self.retry_below
-        outcomes = [*zip(self.names, self.success), (f"retry < {self.retry_below:g}", self.retry_policy()),
-                    ("oracle (any run)", self.success.any(axis=0))]
-        return [{"run": name, "success": float(s.mean()), "right where base doubtful": int(s[doubtful].sum()),
-                 "doubtful": int(doubtful.sum())} for name, s in outcomes]
+        outcomes = [
+            *zip(self.names, self.success),
+            (f"retry < {self.retry_below:g}", self.retry_policy()),
+            ("oracle (any run)", self.success.any(axis=0)),
+        ]
+        return [
+            {"run": name, "success": float(s.mean()), "right where base doubtful": int(s[doubtful].sum()), "doubtful": int(doubtful.sum())}
+            for name, s in outcomes
+        ]
 
 
 def compare_variants(runs: dict[str, list[PoseRecord]], retry_below: float) -> VariantComparison:
@@ -133,15 +140,15 @@ def main(argv: list[str] | None = None) -> int:
     base = evaluate_bundle(bundle, args.split, None, prior=prior, max_frames=args.max_frames)
     threshold = float((bundle.manifest.get("confidence") or {}).get("threshold", 0.5))
     failures = failure_rows(bundle, base.records, threshold)
-    print(f"{bundle.name}@{bundle.version} on {args.split}: failures (ADD(S) >= 0.1 d) by kind; "
-          f"confident = confidence >= {threshold:.2f}")
+    print(f"{bundle.name}@{bundle.version} on {args.split}: failures (ADD(S) >= 0.1 d) by kind; confident = confidence >= {threshold:.2f}")
     print(format_table(failures, fmt="markdown"))
     result: dict[str, Any] = {"model": f"{bundle.name}@{bundle.version}", "split": str(args.split), "failures": failures}
     if variants:
         runs = {"base": base.records}
         for name, settings in variants.items():
-            runs[name] = evaluate_bundle(bundle, args.split, EstimatorConfig.model_validate(settings), prior=prior,
-                                         max_frames=args.max_frames).records
+            runs[name] = evaluate_bundle(
+                bundle, args.split, EstimatorConfig.model_validate(settings), prior=prior, max_frames=args.max_frames
+            ).records
         rows = compare_variants(runs, args.retry_below).rows()
         print()
         print(format_table(rows, fmt="markdown"))

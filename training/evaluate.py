@@ -107,9 +107,7 @@ def evaluate_bundle(
         indices = tqdm(indices, desc="evaluate", unit="frame")
     for index in indices:
         sample = reader[index]
-        instances = [
-            inst for inst in sample.instances if inst.obj_id in bundle.objects and inst.visib_fract >= min_visib_fract
-        ]
+        instances = [inst for inst in sample.instances if inst.obj_id in bundle.objects and inst.visib_fract >= min_visib_fract]
         if not instances:
             continue
         frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
@@ -158,14 +156,26 @@ def evaluate_bundle(
             if in_mask.sum() >= 3:
                 idx = np.flatnonzero(in_mask)
                 ratio, _, unseen = correct_match_share(
-                    entry.features, cloud_feats[torch.as_tensor(idx, device=cloud_feats.device)],
-                    model_points @ R_gt.T + t_gt, points_mm[idx], fmr_tau1_voxels * voxel, unseen_voxels * voxel,
+                    entry.features,
+                    cloud_feats[torch.as_tensor(idx, device=cloud_feats.device)],
+                    model_points @ R_gt.T + t_gt,
+                    points_mm[idx],
+                    fmr_tau1_voxels * voxel,
+                    unseen_voxels * voxel,
                 )
             pose: PoseResult | None = poses[0] if poses else None
             rec = score_instance(
-                sample.scene_id, sample.im_id, inst, entry, pose.R if pose else None, pose.t if pose else None,
-                pose.confidence if pose else 0.0, ratio, shared_ms / len(instances) + solve_ms,
-                list(pose.evidence) if pose else [], unseen,
+                sample.scene_id,
+                sample.im_id,
+                inst,
+                entry,
+                pose.R if pose else None,
+                pose.t if pose else None,
+                pose.confidence if pose else 0.0,
+                ratio,
+                shared_ms / len(instances) + solve_ms,
+                list(pose.evidence) if pose else [],
+                unseen,
             )
             records.append(rec)
     report = summarise(bundle, records, fmr_tau2)
@@ -189,16 +199,42 @@ def score_instance(
     """Score one estimated pose (R, t; None when none was returned) against a GT instance."""
     R_gt, t_gt = np.asarray(inst.R, np.float64), np.asarray(inst.t, np.float64).reshape(3)
     if R is None or t is None:
-        return PoseRecord(scene_id, im_id, inst.obj_id, float(inst.visib_fract), False, float("inf"), float("inf"),
-                          False, float("nan"), float("nan"), 0.0, inlier_ratio, time_ms, unseen_share=unseen_share)
+        return PoseRecord(
+            scene_id,
+            im_id,
+            inst.obj_id,
+            float(inst.visib_fract),
+            False,
+            float("inf"),
+            float("inf"),
+            False,
+            float("nan"),
+            float("nan"),
+            0.0,
+            inlier_ratio,
+            time_ms,
+            unseen_share=unseen_share,
+        )
     model_points = entry.points_mm.cpu().numpy().astype(np.float64)
     # The identity plus the catalogue's discrete symmetries: RRE up to an equivalent rotation.
     symmetries = np.concatenate([np.eye(4)[None], entry.symmetries_discrete]) if entry.symmetric else None
     score = score_pose(model_points, entry.diameter_mm, entry.symmetric, R_gt, t_gt, R, t, symmetries)
     return PoseRecord(
-        scene_id, im_id, inst.obj_id, float(inst.visib_fract), True, float(score.adds_mm), float(score.add_s_mm),
-        score.success_01d, float(score.rre_deg), float(score.rte_mm),
-        float(confidence), inlier_ratio, time_ms, list(evidence or []), unseen_share,
+        scene_id,
+        im_id,
+        inst.obj_id,
+        float(inst.visib_fract),
+        True,
+        float(score.adds_mm),
+        float(score.add_s_mm),
+        score.success_01d,
+        float(score.rre_deg),
+        float(score.rte_mm),
+        float(confidence),
+        inlier_ratio,
+        time_ms,
+        list(evidence or []),
+        unseen_share,
     )
 
 
@@ -228,8 +264,16 @@ def summarise(bundle: ModelBundle, records: list[PoseRecord], fmr_tau2: float = 
         for key in ("ADD(S)-0.1d", "ADD-S AUC", "FMR", "inlier ratio", "unseen share", "ms/object"):
             summary[key] = float(np.mean([row[key] for row in rows]))
         summary["instances"] = float(len(records))
-        rows.append({"object": "mean", "id": -1, "instances": len(records), **{k: v for k, v in summary.items() if k != "instances"},
-                     "RRE deg (median)": float("nan"), "RTE mm (median)": float("nan")})
+        rows.append(
+            {
+                "object": "mean",
+                "id": -1,
+                "instances": len(records),
+                **{k: v for k, v in summary.items() if k != "instances"},
+                "RRE deg (median)": float("nan"),
+                "RTE mm (median)": float("nan"),
+            }
+        )
     return EvalReport(rows=rows, records=records, summary=summary)
 
 
@@ -244,8 +288,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--refine", action="store_true", help="ICP refinement on the full-resolution depth")
     parser.add_argument("--json", default=None, help="write the table and per-pose records here")
-    parser.add_argument("--estimator", default="{}",
-                        help='estimator settings over the checkpoint\'s tuned ones, JSON, e.g. \'{"ransac_iterations": 3000}\'')
+    parser.add_argument(
+        "--estimator", default="{}", help="estimator settings over the checkpoint's tuned ones, JSON, e.g. '{\"ransac_iterations\": 3000}'"
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = parser.parse_args(argv)
     try:
@@ -260,7 +305,13 @@ def main(argv: list[str] | None = None) -> int:
     store = ModelStore(args.store or default_root())
     bundle = load_bundle_from_store(store, args.model, args.device)
     report = evaluate_bundle(
-        bundle, args.split, cfg, prior=args.prior, max_frames=args.max_frames, progress=True, refine=args.refine,
+        bundle,
+        args.split,
+        cfg,
+        prior=args.prior,
+        max_frames=args.max_frames,
+        progress=True,
+        refine=args.refine,
     )
     print(format_table(report.rows, fmt="markdown"))
     if args.json:

@@ -49,8 +49,7 @@ class LossPair:
         m, n = self.obj_feats.shape[0], self.scene_feats.shape[0]
         if self.obj_points_mm.shape != (m, 3) or self.scene_points_mm.shape != (n, 3):
             raise ValueError(
-                f"points must be ({m}, 3) and ({n}, 3), got {tuple(self.obj_points_mm.shape)} "
-                f"and {tuple(self.scene_points_mm.shape)}"
+                f"points must be ({m}, 3) and ({n}, 3), got {tuple(self.obj_points_mm.shape)} and {tuple(self.scene_points_mm.shape)}"
             )
         if self.positives.ndim != 2 or self.positives.shape[1] != 2:
             raise ValueError(f"positives must have shape (P, 2), got {tuple(self.positives.shape)}")
@@ -82,9 +81,7 @@ def _mean_or_zero(values: list[torch.Tensor], like: torch.Tensor) -> torch.Tenso
     return cat.mean() if cat.numel() else like.sum() * 0.0  # keeps the graph for DDP
 
 
-def hardest_contrastive_loss(
-    pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Generator
-) -> LossTerms:
+def hardest_contrastive_loss(pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Generator) -> LossTerms:
     """The paper's hardest-contrastive loss with safety radii, over a batch of pairs.
 
     Means run over all positives (and all anchors with a valid negative) of the batch.
@@ -177,16 +174,16 @@ def infonce_loss(pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Ge
         a, b = fo[i], fs[j]
         d_pos.append(_distance(a, b).detach())
         # Object -> scene: matched scene voxels, then extra random scene voxels.
-        loss, correct = _infonce_rows(a, fs, j, cfg.infonce_scene_negatives, pair.scene_points_mm, pair.radius_scene_mm,
-                                      cfg.temperature, generator)
+        loss, correct = _infonce_rows(
+            a, fs, j, cfg.infonce_scene_negatives, pair.scene_points_mm, pair.radius_scene_mm, cfg.temperature, generator
+        )
         losses_o2s.append(loss)
         accuracy.append(correct.float())
         # Scene -> object: matched object voxels, then extra random object voxels. Only the extra
         # ones reach the side the camera does not see: without them nothing keeps a scene voxel
         # away from the hidden side's features, and mutual matching over the whole object model
         # then pairs it with a point there (the flipped poses of near-symmetric objects).
-        loss, _ = _infonce_rows(b, fo, i, cfg.infonce_object_negatives, pair.obj_points_mm, pair.radius_obj_mm,
-                                cfg.temperature, generator)
+        loss, _ = _infonce_rows(b, fo, i, cfg.infonce_object_negatives, pair.obj_points_mm, pair.radius_obj_mm, cfg.temperature, generator)
         losses_s2o.append(loss)
     like = pairs[0].obj_feats
     o2s = _mean_or_zero(losses_o2s, like)
@@ -208,8 +205,14 @@ def infonce_loss(pairs: Sequence[LossPair], cfg: LossConfig, generator: torch.Ge
 
 
 def _infonce_rows(
-    anchors: torch.Tensor, feats: torch.Tensor, matched: torch.Tensor, extra: int, points_mm: torch.Tensor,
-    radius_mm: float, temperature: float, generator: torch.Generator,
+    anchors: torch.Tensor,
+    feats: torch.Tensor,
+    matched: torch.Tensor,
+    extra: int,
+    points_mm: torch.Tensor,
+    radius_mm: float,
+    temperature: float,
+    generator: torch.Generator,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One InfoNCE direction. Anchor k (anchors: (P, F)) competes for its positive feats[matched[k]]
     against the other matched rows of `feats` (N, F) plus `extra` random ones; candidates within

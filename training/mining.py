@@ -89,9 +89,7 @@ def cloud_diameter(points_mm: np.ndarray) -> float:
     return float(pdist(hull).max())
 
 
-def safety_radii(
-    mode: SafetyMode, t_scale: float, object_diameter_mm: float, scene_diameter_mm: float
-) -> tuple[float, float]:
+def safety_radii(mode: SafetyMode, t_scale: float, object_diameter_mm: float, scene_diameter_mm: float) -> tuple[float, float]:
     """Safety radii (tau_N on the object side, tau_N on the scene side) in mm.
 
     "off": no exclusion (only the anchor's own location is excluded). "scene": the paper's Fig. 3b,
@@ -147,8 +145,7 @@ def hardest_negatives(
     n_anchor, n_cand = anchor_feats.shape[0], candidate_feats.shape[0]
     if anchor_points_mm.shape != (n_anchor, 3) or candidate_points_mm.shape != (n_cand, 3):
         raise ValueError(
-            f"points must be ({n_anchor}, 3) and ({n_cand}, 3), got "
-            f"{tuple(anchor_points_mm.shape)} and {tuple(candidate_points_mm.shape)}"
+            f"points must be ({n_anchor}, 3) and ({n_cand}, 3), got {tuple(anchor_points_mm.shape)} and {tuple(candidate_points_mm.shape)}"
         )
     device = anchor_feats.device
     index = torch.zeros(n_anchor, dtype=torch.int64, device=device)

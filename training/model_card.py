@@ -179,8 +179,10 @@ def _calibration(calibration: dict[str, Any]) -> str:
             text += f"; held-out AUC {_fmt(held.get('roc_auc'), 3)}, recall {_fmt(held.get('recall'), 3)}"
         real = calibration.get("real_negatives")
         if real:
-            text += (f"; real negatives >= threshold: {real['decoy_boxes']['confident']}/{real['decoy_boxes']['answers']} decoy boxes, "
-                     f"{real['no_boxes']['confident']}/{real['no_boxes']['answers']} without boxes")
+            text += (
+                f"; real negatives >= threshold: {real['decoy_boxes']['confident']}/{real['decoy_boxes']['answers']} decoy boxes, "
+                f"{real['no_boxes']['confident']}/{real['no_boxes']['answers']} without boxes"
+            )
         return text
     text = f"{calibration.get('samples', '?')} poses ({calibration.get('positives', '?')} right"
     if calibration.get("absent_object_negatives"):
@@ -203,8 +205,7 @@ def _per_object(manifest: dict[str, Any], prior: str | None = None) -> list[str]
     return lines
 
 
-def render_card(manifests: dict[str, dict[int, dict[str, Any]]], aliases: dict[str, dict[str, int]],
-                notes: dict[str, str]) -> str:
+def render_card(manifests: dict[str, dict[int, dict[str, Any]]], aliases: dict[str, dict[str, int]], notes: dict[str, str]) -> str:
     """The card's Markdown. `aliases`: name -> alias -> version (the store's, e.g. production)."""
     lines = [
         "# Model card",
@@ -231,11 +232,20 @@ def render_card(manifests: dict[str, dict[int, dict[str, Any]]], aliases: dict[s
                 f"features, {preprocess.get('voxel_mm', '?')} mm voxels, RGB {'on' if preprocess.get('use_rgb') else 'off'}; "
                 f"confidence threshold {manifest.get('confidence', {}).get('threshold', '?')}, calibrated on "
                 f"`{calibration.get('split') or ', '.join(calibration.get('splits', [])) or '?'}`). Held-out metrics per object"
-                + (":" if "by_prior" not in manifest.get("metrics", {}) else ", with the true visible boxes (`gt`) and without boxes (`none`):"),
+                + (
+                    ":"
+                    if "by_prior" not in manifest.get("metrics", {})
+                    else ", with the true visible boxes (`gt`) and without boxes (`none`):"
+                ),
                 "",
                 *(
-                    [line for prior in manifest["metrics"]["by_prior"] for line in [f"Prior `{prior}`:", "", *_per_object(manifest, prior), ""]]
-                    if "by_prior" in manifest.get("metrics", {}) else [*_per_object(manifest), ""]
+                    [
+                        line
+                        for prior in manifest["metrics"]["by_prior"]
+                        for line in [f"Prior `{prior}`:", "", *_per_object(manifest, prior), ""]
+                    ]
+                    if "by_prior" in manifest.get("metrics", {})
+                    else [*_per_object(manifest), ""]
                 ),
                 f"Reproduce: `{manifest.get('training', {}).get('command', '')}` then `{manifest.get('command', '')}` "
                 "(`docs/training.md` explains the recipe).",
@@ -244,8 +254,7 @@ def render_card(manifests: dict[str, dict[int, dict[str, Any]]], aliases: dict[s
         lines += [
             "### Versions",
             "",
-            "| version | date | networks | training data | steps | run-time settings | ADD(S)-0.1d | ADD-S AUC | "
-            "ms/object | calibration |",
+            "| version | date | networks | training data | steps | run-time settings | ADD(S)-0.1d | ADD-S AUC | ms/object | calibration |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for version in sorted(versions):

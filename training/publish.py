@@ -29,7 +29,12 @@ import numpy as np
 import torch
 
 from fcgf6d.bundle import (
-    FORMAT_VERSION, ObjectEntry, PreprocessConfig, bundle_files, load_bundle, manifest_preprocess,
+    FORMAT_VERSION,
+    ObjectEntry,
+    PreprocessConfig,
+    bundle_files,
+    load_bundle,
+    manifest_preprocess,
 )
 from fcgf6d.estimator import EstimatorConfig
 from fcgf6d.estimator_config import parse_estimator_settings
@@ -78,7 +83,9 @@ def build_object_cache(
                 points_mm=torch.from_numpy(points[rep].astype(np.float32)),
                 colors=torch.from_numpy(colors[rep].astype(np.float32)),
                 normals=torch.from_numpy(normals[rep].astype(np.float32)),
-                features=(torch.nn.functional.normalize(features.float(), dim=1) if preprocess.normalize_features else features.float()).cpu(),
+                features=(
+                    torch.nn.functional.normalize(features.float(), dim=1) if preprocess.normalize_features else features.float()
+                ).cpu(),
                 symmetries_discrete=np.asarray(obj.symmetries_discrete, np.float64).reshape(-1, 4, 4),
             )
         )
@@ -101,7 +108,9 @@ def code_revision() -> str:
     try:
         root = Path(__file__).resolve().parents[1]
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
         return rev + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -200,8 +209,12 @@ def publish_run(
     scene_net, object_net = model.scene_net, model.object_net
     d = cfg.data
     preprocess = PreprocessConfig(
-        voxel_mm=d.voxel_mm, scene_points=d.scene_points, object_points=d.object_points, use_rgb=d.use_rgb,
-        normalize_features=cfg.model.normalize_features, crop_factor=d.crop_factor if d.crop else None,
+        voxel_mm=d.voxel_mm,
+        scene_points=d.scene_points,
+        object_points=d.object_points,
+        use_rgb=d.use_rgb,
+        normalize_features=cfg.model.normalize_features,
+        crop_factor=d.crop_factor if d.crop else None,
     )
     catalogue = load_catalogue(models_dir, names=LMO_NAMES, object_ids=d.object_ids)
     log = run / "train_log.jsonl"
@@ -214,8 +227,17 @@ def publish_run(
         "last_validation": val[-1] if val else None,
     }
     return publish_networks(
-        store, name, scene_net, object_net, cfg.model.net, preprocess, catalogue,
-        train_config=cfg.model_dump(mode="json"), seed=cfg.seed, extra={"training": training}, **kwargs,
+        store,
+        name,
+        scene_net,
+        object_net,
+        cfg.model.net,
+        preprocess,
+        catalogue,
+        train_config=cfg.model_dump(mode="json"),
+        seed=cfg.seed,
+        extra={"training": training},
+        **kwargs,
     )
 
 
@@ -250,8 +272,17 @@ def publish_version(
     catalogue = load_catalogue(models_dir, names=LMO_NAMES, object_ids=cfg.data.object_ids)
     training = {**(manifest.get("training") or {}), "republished_from": f"{manifest['name']}@{manifest['version']}"}
     return publish_networks(
-        store, name, model.scene_net, model.object_net, cfg.model.net, manifest_preprocess(manifest), catalogue,
-        train_config=manifest["config"], seed=int(manifest.get("seed", cfg.seed)), extra={"training": training}, **kwargs,
+        store,
+        name,
+        model.scene_net,
+        model.object_net,
+        cfg.model.net,
+        manifest_preprocess(manifest),
+        catalogue,
+        train_config=manifest["config"],
+        seed=int(manifest.get("seed", cfg.seed)),
+        extra={"training": training},
+        **kwargs,
     )
 
 
@@ -266,14 +297,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calib-split", default=None, help="BOP split to calibrate the confidence on")
     parser.add_argument("--eval-split", default=None, help="held-out BOP split whose metrics go into the manifest")
     parser.add_argument("--prior", choices=["none", "gt"], default="none", help="detection prior of the held-out metrics")
-    parser.add_argument("--eval-prior", choices=["none", "gt"], nargs="+", default=None,
-                        help="priors of the held-out metrics (default: --prior); the first is the summary")
+    parser.add_argument(
+        "--eval-prior",
+        choices=["none", "gt"],
+        nargs="+",
+        default=None,
+        help="priors of the held-out metrics (default: --prior); the first is the summary",
+    )
     parser.add_argument("--confidence", default=None, help="a confidence section from python -m training.calibrate --json")
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--promote", default=None, help="alias to point at the new version")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--train-command", default=None, help="the command that trained the run (recorded in the manifest)")
-    parser.add_argument("--estimator", default="{}", help='tuned estimator settings, JSON, e.g. \'{"matching_top_k": 8}\'')
+    parser.add_argument("--estimator", default="{}", help="tuned estimator settings, JSON, e.g. '{\"matching_top_k\": 8}'")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -285,8 +321,13 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # say which setting, before any work
         parser.error(f"--estimator: {exc}")
     common: dict[str, Any] = dict(
-        calib_split=args.calib_split, eval_split=args.eval_split, prior=args.prior, max_frames=args.max_frames,
-        promote=args.promote, estimator=estimator, eval_priors=tuple(args.eval_prior) if args.eval_prior else None,
+        calib_split=args.calib_split,
+        eval_split=args.eval_split,
+        prior=args.prior,
+        max_frames=args.max_frames,
+        promote=args.promote,
+        estimator=estimator,
+        eval_priors=tuple(args.eval_prior) if args.eval_prior else None,
         confidence=json.loads(Path(args.confidence).read_text()) if args.confidence else None,
         command="python -m training.publish " + shlex.join(sys.argv[1:] if argv is None else argv),
     )

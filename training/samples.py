@@ -86,8 +86,7 @@ def write_frame(path: Path, frame: FrameSample) -> None:
     n = frame.points_mm.shape[0]
     if frame.points_mm.shape != (n, 3) or frame.colors.shape != (n, 3) or frame.labels.shape != (n,):
         raise ValueError(
-            f"points {frame.points_mm.shape}, colors {frame.colors.shape} and labels "
-            f"{frame.labels.shape} must be (N, 3), (N, 3), (N,)"
+            f"points {frame.points_mm.shape}, colors {frame.colors.shape} and labels {frame.labels.shape} must be (N, 3), (N, 3), (N,)"
         )
     _atomic_savez(
         path,
@@ -207,8 +206,7 @@ def object_pools(models_dir: str | Path, pool_points: int, seed: int) -> list[Ob
     for obj in load_catalogue(models_dir, names=LMO_NAMES):
         points, colors, normals = sample_surface(obj, pool_points, rng)
         centre = np.asarray(obj.bbox_min_mm, np.float32) + 0.5 * np.asarray(obj.extents_mm, np.float32)
-        pools.append(ObjectPool(obj.id, obj.name, float(obj.diameter_mm), bool(obj.symmetric), centre,
-                                points, colors, normals))
+        pools.append(ObjectPool(obj.id, obj.name, float(obj.diameter_mm), bool(obj.symmetric), centre, points, colors, normals))
     return pools
 
 
@@ -297,13 +295,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-depth-mm", type=float, default=4000.0)
     parser.add_argument("--no-hole-filling", action="store_true")
-    parser.add_argument("--smoothed-depth", action="store_true",
-                        help="let hole filling move measured pixels too (how sample folders were made before)")
+    parser.add_argument(
+        "--smoothed-depth", action="store_true", help="let hole filling move measured pixels too (how sample folders were made before)"
+    )
     parser.add_argument("--max-frames", type=int, default=None)
     args = parser.parse_args(argv)
-    out = convert_split(args.split, args.out, args.models, args.pool_points, args.seed,
-                        not args.no_hole_filling, args.max_depth_mm, args.max_frames, progress=True,
-                        measured_depth="smoothed" if args.smoothed_depth else "kept")
+    out = convert_split(
+        args.split,
+        args.out,
+        args.models,
+        args.pool_points,
+        args.seed,
+        not args.no_hole_filling,
+        args.max_depth_mm,
+        args.max_frames,
+        progress=True,
+        measured_depth="smoothed" if args.smoothed_depth else "kept",
+    )
     meta = read_meta(out)
     n_inst = sum(len(f["instances"]) for f in meta["frames"])
     print(f"{out}: {len(meta['frames'])} frames, {n_inst} instances")

@@ -45,8 +45,9 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
     parser.add_argument("--max-steps", type=int, default=None, help="stop at this step (schedule unchanged)")
     parser.add_argument("--minutes", type=float, default=None, help="stop after this much wall time")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config field, e.g. --set loss.kind=infonce (repeatable)")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field, e.g. --set loss.kind=infonce (repeatable)"
+    )
     args = parser.parse_args(argv)
     cfg = load_config(args.config, parse_overrides(args.set))
     try:

@@ -84,8 +84,7 @@ def convert_sync_batchnorm(module: nn.Module) -> nn.Module:
     drop the SparseTensor wrapper), keeping weights and running statistics."""
     for name, child in module.named_children():
         if isinstance(child, BatchNorm):
-            sync = SparseSyncBatchNorm(child.num_features, child.eps, child.momentum, child.affine,
-                                       child.track_running_stats)
+            sync = SparseSyncBatchNorm(child.num_features, child.eps, child.momentum, child.affine, child.track_running_stats)
             sync.load_state_dict(child.state_dict())
             sync.train(child.training)
             setattr(module, name, sync)
@@ -121,9 +120,7 @@ def _seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
 
 
-def _loss_pairs(
-    batch: list[PairSample], fo: torch.Tensor, fs: torch.Tensor, device: torch.device
-) -> list[LossPair]:
+def _loss_pairs(batch: list[PairSample], fo: torch.Tensor, fs: torch.Tensor, device: torch.device) -> list[LossPair]:
     fo_list = torch.split(fo, [p.obj_coords.shape[0] for p in batch])
     fs_list = torch.split(fs, [p.scene_coords.shape[0] for p in batch])
     return [
@@ -245,16 +242,19 @@ def run_training(
         warnings.warn(f"{run_dir}: no checkpoint to resume from, starting at step 0", stacklevel=2)
     net: nn.Module = model
     if ctx.world_size > 1:
-        net = nn.parallel.DistributedDataParallel(
-            model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None
-        )
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
 
     dataset = PairDataset(cfg.data.train_dir, cfg, seed=cfg.seed)
     sampler = InfiniteDrawSampler(len(dataset), cfg.batch_size, cfg.seed, ctx.rank, ctx.world_size, start_step)
     loader = DataLoader(
-        dataset, batch_size=cfg.batch_size, sampler=sampler, collate_fn=list,
-        num_workers=cfg.data.num_workers, worker_init_fn=_worker_init,
-        persistent_workers=cfg.data.num_workers > 0, prefetch_factor=2 if cfg.data.num_workers else None,
+        dataset,
+        batch_size=cfg.batch_size,
+        sampler=sampler,
+        collate_fn=list,
+        num_workers=cfg.data.num_workers,
+        worker_init_fn=_worker_init,
+        persistent_workers=cfg.data.num_workers > 0,
+        prefetch_factor=2 if cfg.data.num_workers else None,
     )
     val_pairs = _validation_pairs(cfg) if ctx.is_main else []
     whole_scene_val = ctx.is_main and cfg.data.crop and cfg.log.val_whole_scene
@@ -274,12 +274,14 @@ def run_training(
     def validate(step: int) -> None:
         if not val_pairs or logger is None:
             return
-        score = score_pairs(model, val_pairs, ctx.device, cfg.data.voxel_mm, cfg.model.normalize_features,
-                            batch_size=cfg.batch_size, autocast=autocast)
+        score = score_pairs(
+            model, val_pairs, ctx.device, cfg.data.voxel_mm, cfg.model.normalize_features, batch_size=cfg.batch_size, autocast=autocast
+        )
         values = score.as_dict()
         if val_scenes:
-            whole = score_pairs(model, val_scenes, ctx.device, cfg.data.voxel_mm, cfg.model.normalize_features,
-                                batch_size=cfg.batch_size, autocast=autocast)
+            whole = score_pairs(
+                model, val_scenes, ctx.device, cfg.data.voxel_mm, cfg.model.normalize_features, batch_size=cfg.batch_size, autocast=autocast
+            )
             values.update(whole.as_dict("val_scene_"))
         logger.record("val", step, values)
         last_val[:] = [score]
@@ -327,8 +329,9 @@ def run_training(
         if logger is not None and (step % cfg.log.log_every == 0 or step == stop_step):
             elapsed = time.perf_counter() - window_start
             values = {k: v / window_steps for k, v in sums.items()}
-            values.update(lr=lr, steps_per_s=window_steps / max(elapsed, 1e-9),
-                          cpu_s_per_step=(time.process_time() - window_cpu) / window_steps)
+            values.update(
+                lr=lr, steps_per_s=window_steps / max(elapsed, 1e-9), cpu_s_per_step=(time.process_time() - window_cpu) / window_steps
+            )
             logger.record("train", step, values)
             sums.clear()
             window_start, window_cpu, window_steps = time.perf_counter(), time.process_time(), 0

@@ -36,8 +36,13 @@ class MatchScore:
     unseen: float = 0.0
 
     def as_dict(self, prefix: str = "val_") -> dict[str, float]:
-        return {f"{prefix}share": self.share, f"{prefix}chance": self.chance, f"{prefix}unseen": self.unseen,
-                f"{prefix}matches": self.matches, f"{prefix}pairs": float(self.pairs)}
+        return {
+            f"{prefix}share": self.share,
+            f"{prefix}chance": self.chance,
+            f"{prefix}unseen": self.unseen,
+            f"{prefix}matches": self.matches,
+            f"{prefix}pairs": float(self.pairs),
+        }
 
 
 def correct_match_share(
@@ -130,5 +135,4 @@ def score_pairs(
                 chances.append(chance_share(obj_cam, pair.scene_points_mm, tau))
     finally:
         model.train(was_training)
-    return MatchScore(float(np.mean(shares)), float(np.mean(chances)), float(np.mean(matches)), len(pairs),
-                      float(np.mean(unseen)))
+    return MatchScore(float(np.mean(shares)), float(np.mean(chances)), float(np.mean(matches)), len(pairs), float(np.mean(unseen)))

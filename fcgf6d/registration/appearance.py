@@ -59,13 +59,13 @@ def depth_normals(depth_mm: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndar
     du = np.zeros_like(xyz)
     dv = np.zeros_like(xyz)
     inner_u, inner_v = np.s_[:, step:-step], np.s_[step:-step, :]
-    du[inner_u] = xyz[:, 2 * step:] - xyz[:, : -2 * step]
-    dv[inner_v] = xyz[2 * step:] - xyz[: -2 * step]
+    du[inner_u] = xyz[:, 2 * step :] - xyz[:, : -2 * step]
+    dv[inner_v] = xyz[2 * step :] - xyz[: -2 * step]
     normals = np.cross(du, dv)
     norm = np.linalg.norm(normals, axis=-1, keepdims=True)
     valid = (depth > 0) & (norm[..., 0] > 1e-9)
-    valid[inner_u] &= (depth[:, 2 * step:] > 0) & (depth[:, : -2 * step] > 0) & (np.abs(du[inner_u][..., 2]) < 0.05 * depth[inner_u])
-    valid[inner_v] &= (depth[2 * step:] > 0) & (depth[: -2 * step] > 0) & (np.abs(dv[inner_v][..., 2]) < 0.05 * depth[inner_v])
+    valid[inner_u] &= (depth[:, 2 * step :] > 0) & (depth[:, : -2 * step] > 0) & (np.abs(du[inner_u][..., 2]) < 0.05 * depth[inner_u])
+    valid[inner_v] &= (depth[2 * step :] > 0) & (depth[: -2 * step] > 0) & (np.abs(dv[inner_v][..., 2]) < 0.05 * depth[inner_v])
     valid[:step] = valid[-step:] = False
     valid[:, :step] = valid[:, -step:] = False
     normals = np.where(valid[..., None], normals / np.maximum(norm, 1e-12), 0.0)

@@ -29,9 +29,7 @@ class ConfidenceModel(BaseModel):
     @model_validator(mode="after")
     def _lengths_match(self) -> ConfidenceModel:
         if len(self.weights) != len(self.feature_names):
-            raise ValueError(
-                f"{len(self.weights)} weights for {len(self.feature_names)} features {self.feature_names}"
-            )
+            raise ValueError(f"{len(self.weights)} weights for {len(self.feature_names)} features {self.feature_names}")
         unknown = [n for n in self.feature_names if n not in FEATURE_NAMES]
         if unknown:
             raise ValueError(f"unknown confidence features {unknown}; known: {FEATURE_NAMES}")

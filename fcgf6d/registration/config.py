@@ -36,9 +36,10 @@ class RegistrationConfig(BaseModel):
     refit_iterations: int = Field(5, ge=0, description="least-squares refit rounds on the inliers at most")
     min_inliers: int = Field(6, ge=3, description="fewer inliers than this: ok=False")
     hypotheses: int = Field(
-        1, ge=1, le=64,
-        description="distinct refit poses `register_hypotheses` returns for verification "
-        "(torch backend; Open3D gives its one)",
+        1,
+        ge=1,
+        le=64,
+        description="distinct refit poses `register_hypotheses` returns for verification (torch backend; Open3D gives its one)",
     )
     # Torch backend only.
     sampling: Literal["uniform", "compatible"] = Field(
@@ -54,8 +55,7 @@ class RegistrationConfig(BaseModel):
     batch_size: int | None = Field(
         None,
         ge=1,
-        description="largest batch of hypotheses (batches start at 256 and double); "
-        "None: 2,048 on the CPU, 65,536 on CUDA",
+        description="largest batch of hypotheses (batches start at 256 and double); None: 2,048 on the CPU, 65,536 on CUDA",
     )
     budget_mb: float = Field(32.0, gt=0, description="largest (hypotheses, correspondences) scoring tile")
 

@@ -118,8 +118,14 @@ def visible_surface_agreement(
 
 
 def _visible_projection(
-    points_mm: np.ndarray, normals: np.ndarray | None, R: np.ndarray, t: np.ndarray, depth_mm: np.ndarray, K: np.ndarray,
-    tol_mm: float, spacing_mm: float | None,
+    points_mm: np.ndarray,
+    normals: np.ndarray | None,
+    R: np.ndarray,
+    t: np.ndarray,
+    depth_mm: np.ndarray,
+    K: np.ndarray,
+    tol_mm: float,
+    spacing_mm: float | None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """The visible model points (see `visible_surface_agreement`, whose arguments these are):
     their indices (V,) into `points_mm`, pixel rows and cols (V,), model depths z (V,) and
@@ -229,7 +235,9 @@ def pose_evidence(
         if colors is not None and observation is not None:
             on = index[agree]
             normals_cam = None if normals is None else np.asarray(normals, np.float64)[on] @ R.T
-            looks = appearance_agreement(np.asarray(colors)[on], normals_cam, rows[agree], cols[agree], observation.rgb, observation.normal_map)
+            looks = appearance_agreement(
+                np.asarray(colors)[on], normals_cam, rows[agree], cols[agree], observation.rgb, observation.normal_map
+            )
             colour, normal = looks.colour_agreement, looks.normal_agreement
     return PoseEvidence(
         inlier_count=registration.inlier_count,

@@ -106,6 +106,4 @@ def refine_icp(
         _reg.ICPConvergenceCriteria(max_iteration=iterations),
     )
     transform = np.asarray(result.transformation, dtype=np.float64)
-    return IcpResult(
-        transform[:3, :3].copy(), transform[:3, 3].copy(), float(result.fitness), float(result.inlier_rmse)
-    )
+    return IcpResult(transform[:3, :3].copy(), transform[:3, 3].copy(), float(result.fitness), float(result.inlier_rmse))

@@ -17,9 +17,7 @@ def det3(m: torch.Tensor) -> torch.Tensor:
     return (a * torch.linalg.cross(b, c, dim=-1)).sum(-1)
 
 
-def kabsch(
-    src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
+def kabsch(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Rotations and translations minimising ``sum_i w_i ||R src_i + t - dst_i||^2``, per batch.
 
     Args:

@@ -87,33 +87,28 @@ def _squared_residuals(coeffs: torch.Tensor, features: torch.Tensor, out: torch.
     return torch.mm(coeffs, features, out=res)
 
 
-def _truncated_costs(
-    coeffs: torch.Tensor, features: torch.Tensor, threshold_sq: float, chunk: int, buffer: torch.Tensor
-) -> torch.Tensor:
+def _truncated_costs(coeffs: torch.Tensor, features: torch.Tensor, threshold_sq: float, chunk: int, buffer: torch.Tensor) -> torch.Tensor:
     """MSAC costs (B,): ``sum_k min(r_k^2, threshold^2)`` of B hypotheses, chunked.
 
     The (chunk, K) residuals go into the preallocated ``buffer``: a fresh tile-sized allocation
     per chunk costs more than the product on the CPU.
     """
-    return torch.cat([
-        _squared_residuals(coeffs[c0 : c0 + chunk], features, buffer).clamp_(max=threshold_sq).sum(1)
-        for c0 in range(0, coeffs.shape[0], chunk)
-    ])
+    return torch.cat(
+        [
+            _squared_residuals(coeffs[c0 : c0 + chunk], features, buffer).clamp_(max=threshold_sq).sum(1)
+            for c0 in range(0, coeffs.shape[0], chunk)
+        ]
+    )
 
 
-def _inlier_counts(
-    coeffs: torch.Tensor, features: torch.Tensor, threshold_sq: float, chunk: int, buffer: torch.Tensor
-) -> torch.Tensor:
+def _inlier_counts(coeffs: torch.Tensor, features: torch.Tensor, threshold_sq: float, chunk: int, buffer: torch.Tensor) -> torch.Tensor:
     """Inlier counts (B,) int64 (squared residual below ``threshold_sq``) of B hypotheses, chunked."""
-    return torch.cat([
-        (_squared_residuals(coeffs[c0 : c0 + chunk], features, buffer) < threshold_sq).sum(1)
-        for c0 in range(0, coeffs.shape[0], chunk)
-    ])
+    return torch.cat(
+        [(_squared_residuals(coeffs[c0 : c0 + chunk], features, buffer) < threshold_sq).sum(1) for c0 in range(0, coeffs.shape[0], chunk)]
+    )
 
 
-def _distinct(
-    costs: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, radius: float, min_shift: float, limit: int
-) -> torch.Tensor:
+def _distinct(costs: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, radius: float, min_shift: float, limit: int) -> torch.Tensor:
     """Indices of up to ``limit`` hypotheses, lowest cost first, each moving the source points by
     more than ``min_shift`` (mm, bounded by ``||dR||_F * radius + ||dt||``) from every cheaper one
     kept: greedy non-maximum suppression, so that copies of one pose do not fill the pool.
@@ -136,9 +131,7 @@ def _distinct(
     return order[torch.as_tensor(kept, dtype=torch.long, device=costs.device)]
 
 
-def ransac_torch(
-    src: torch.Tensor, dst: torch.Tensor, cfg: RegistrationConfig
-) -> TorchRansacResult:
+def ransac_torch(src: torch.Tensor, dst: torch.Tensor, cfg: RegistrationConfig) -> TorchRansacResult:
     """RANSAC over K correspondences ``src[k] <-> dst[k]`` on their device.
 
     Args:
@@ -153,9 +146,7 @@ def ransac_torch(
         raise ValueError(f"src and dst must both be (K, 3), got {tuple(src.shape)} and {tuple(dst.shape)}")
     device, dtype = src.device, src.dtype
     k = src.shape[0]
-    identity = TorchRansacResult(
-        torch.eye(3, dtype=dtype, device=device), torch.zeros(3, dtype=dtype, device=device), 0, 0
-    )
+    identity = TorchRansacResult(torch.eye(3, dtype=dtype, device=device), torch.zeros(3, dtype=dtype, device=device), 0, 0)
     if k < 3:
         return identity
     # Centring keeps the expanded residuals well conditioned in float32 (scene points lie ~1 m

@@ -31,9 +31,7 @@ def _as_pairs(pairs: ArrayLike, n_src: int, n_dst: int) -> np.ndarray:
     if pairs_np.ndim != 2 or pairs_np.shape[1] != 2:
         raise ValueError(f"pairs must be (K, 2), got {tuple(pairs_np.shape)}")
     pairs_np = pairs_np.astype(np.int64, copy=False)
-    if pairs_np.size and (
-        pairs_np.min() < 0 or pairs_np[:, 0].max() >= n_src or pairs_np[:, 1].max() >= n_dst
-    ):
+    if pairs_np.size and (pairs_np.min() < 0 or pairs_np[:, 0].max() >= n_src or pairs_np[:, 1].max() >= n_dst):
         raise ValueError(f"pairs index outside src ({n_src} points) or dst ({n_dst} points)")
     return pairs_np
 
@@ -181,28 +179,35 @@ def register_hypotheses(
     # Refits and the reported residuals use float64 copies of the corresponded points.
     src64, dst64 = _gather64(src_points_mm, pairs_np[:, 0]), _gather64(dst_points_mm, pairs_np[:, 1])
     if cfg.backend == "torch":
-        device = torch.device(cfg.device) if cfg.device else (
-            src_points_mm.device if isinstance(src_points_mm, torch.Tensor) else torch.device("cpu")
+        device = (
+            torch.device(cfg.device)
+            if cfg.device
+            else (src_points_mm.device if isinstance(src_points_mm, torch.Tensor) else torch.device("cpu"))
         )
         # The search runs in float32 on the device; float64 buys nothing at a 4 mm threshold.
         src_k = torch.as_tensor(src64, device=device, dtype=torch.float32)
         dst_k = torch.as_tensor(dst64, device=device, dtype=torch.float32)
         found = ransac_torch(src_k, dst_k, cfg)
         count, iterations = found.count, found.iterations
-        starts = [] if count == 0 else list(zip(found.candidates_R.detach().cpu().double().numpy(),
-                                                found.candidates_t.detach().cpu().double().numpy()))
-    else:
-        transform, found_o3d, iterations = ransac_open3d(
-            _as_numpy64(src_points_mm), _as_numpy64(dst_points_mm), pairs_np, cfg
+        starts = (
+            []
+            if count == 0
+            else list(zip(found.candidates_R.detach().cpu().double().numpy(), found.candidates_t.detach().cpu().double().numpy()))
         )
+    else:
+        transform, found_o3d, iterations = ransac_open3d(_as_numpy64(src_points_mm), _as_numpy64(dst_points_mm), pairs_np, cfg)
         starts = [(transform[:3, :3], transform[:3, 3])]
         count = int(found_o3d)
     if count == 0:
         return [failed_registration(cfg.backend, iterations)]
 
     rots, transs, inliers = refit_batch(
-        src64, dst64, np.stack([r for r, _ in starts]), np.stack([t for _, t in starts]),
-        cfg.inlier_distance_mm, cfg.refit_iterations,
+        src64,
+        dst64,
+        np.stack([r for r, _ in starts]),
+        np.stack([t for _, t in starts]),
+        cfg.inlier_distance_mm,
+        cfg.refit_iterations,
     )
     # Two poses are one when they move every corresponded object point to within the inlier
     # distance of each other; top-k matching repeats each object point k times, once suffices.
@@ -223,8 +228,13 @@ def _same_pose(points: np.ndarray, a: Registration, b: Registration, tol_mm: flo
 
 
 def _registration(
-    src64: np.ndarray, dst64: np.ndarray, rot: np.ndarray, trans: np.ndarray, inlier: np.ndarray,
-    cfg: RegistrationConfig, iterations: int,
+    src64: np.ndarray,
+    dst64: np.ndarray,
+    rot: np.ndarray,
+    trans: np.ndarray,
+    inlier: np.ndarray,
+    cfg: RegistrationConfig,
+    iterations: int,
 ) -> Registration:
     """The statistics of one refit pose and its inlier mask (ok=False when it degenerates)."""
     k = src64.shape[0]

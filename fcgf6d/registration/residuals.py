@@ -33,9 +33,7 @@ def hypothesis_coefficients(rot: torch.Tensor, trans: torch.Tensor) -> torch.Ten
     """(B, 17) vectors c(R, t) matching ``residual_features``. rot: (B, 3, 3); trans: (B, 3)."""
     t_sq = (trans * trans).sum(1, keepdim=True)
     rt_t = (rot.transpose(1, 2) @ trans.unsqueeze(-1)).squeeze(-1)
-    return torch.cat(
-        [t_sq, torch.ones_like(t_sq), -2.0 * trans, 2.0 * rt_t, -2.0 * rot.reshape(-1, 9)], dim=1
-    )
+    return torch.cat([t_sq, torch.ones_like(t_sq), -2.0 * trans, 2.0 * rt_t, -2.0 * rot.reshape(-1, 9)], dim=1)
 
 
 def weighted_moments(weights: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

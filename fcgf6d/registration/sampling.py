@@ -18,8 +18,13 @@ __all__ = ["compatible_triples"]
 
 
 def _compatible(
-    src: torch.Tensor, dst: torch.Tensor, anchor: torch.Tensor, cand_src: torch.Tensor, cand_dst: torch.Tensor,
-    tolerance_mm: float, min_edge_mm: float,
+    src: torch.Tensor,
+    dst: torch.Tensor,
+    anchor: torch.Tensor,
+    cand_src: torch.Tensor,
+    cand_dst: torch.Tensor,
+    tolerance_mm: float,
+    min_edge_mm: float,
 ) -> torch.Tensor:
     """(n, M) bool: candidate m of row r keeps its distance to correspondence anchor[r] within
     ``tolerance_mm`` between source and destination, and lies at least ``min_edge_mm`` away.

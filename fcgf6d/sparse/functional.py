@@ -169,9 +169,7 @@ def _subm_backward(
     # gradient also give the weight gradient.
     if not need_x and need_w and _use_dense(kmap, x.shape[1]):
         return None, _subm_dense_weight_grad(x, grad_out, kmap)
-    return _subm_pass(
-        grad_out, w, kmap, flipped=True, compute_out=need_x, feats_for_grad=x if need_w else None
-    )
+    return _subm_pass(grad_out, w, kmap, flipped=True, compute_out=need_x, feats_for_grad=x if need_w else None)
 
 
 def _strided_forward(x: Tensor, w: Tensor, dmap: DownsampleMap) -> Tensor:
@@ -259,9 +257,7 @@ def _check_weight(feats: Tensor, weight: Tensor, volume: int, n_in: int) -> None
     if feats.dim() != 2 or feats.shape[0] != n_in:
         raise ValueError(f"feats must have shape ({n_in}, C_in), got {tuple(feats.shape)}")
     if weight.dim() != 3 or weight.shape[0] != volume or weight.shape[1] != feats.shape[1]:
-        raise ValueError(
-            f"weight must have shape ({volume}, {feats.shape[1]}, C_out), got {tuple(weight.shape)}"
-        )
+        raise ValueError(f"weight must have shape ({volume}, {feats.shape[1]}, C_out), got {tuple(weight.shape)}")
 
 
 def submanifold_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
@@ -294,9 +290,7 @@ def transposed_conv(feats: Tensor, weight: Tensor, dmap: DownsampleMap) -> Tenso
 def linear(feats: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     """A 1x1x1 conv: (N, C_in) @ weight[0] (C_in, C_out) (+ bias (C_out,)) -> (N, C_out)."""
     if weight.dim() != 3 or weight.shape[0] != 1 or weight.shape[1] != feats.shape[-1]:
-        raise ValueError(
-            f"weight must have shape (1, {feats.shape[-1]}, C_out), got {tuple(weight.shape)}"
-        )
+        raise ValueError(f"weight must have shape (1, {feats.shape[-1]}, C_out), got {tuple(weight.shape)}")
     if bias is None:
         return torch.mm(feats, weight[0])
     return torch.addmm(bias, feats, weight[0])

@@ -72,9 +72,7 @@ class KernelMap:
 
     def __init__(self, table: Tensor, kernel_size: int, stride: int) -> None:
         if table.dim() != 2 or table.shape[1] != kernel_size**3:
-            raise ValueError(
-                f"table must have shape (N, {kernel_size**3}), got {tuple(table.shape)}"
-            )
+            raise ValueError(f"table must have shape (N, {kernel_size**3}), got {tuple(table.shape)}")
         self.table = table
         self.kernel_size = kernel_size
         self.stride = stride
@@ -123,9 +121,7 @@ def _build_chunks(table: Tensor, centre: int, pairs_per_chunk: int) -> tuple[Chu
     at_end = csum.index_select(0, ends)
     at_start = torch.cat([torch.zeros_like(at_end[:1]), at_end[:-1]])
     counts_all = (at_end - at_start).tolist()
-    chunk_of_row = torch.repeat_interleave(
-        torch.arange(len(bounds) - 1, device=device), torch.tensor(bounds, device=device).diff()
-    )
+    chunk_of_row = torch.repeat_interleave(torch.arange(len(bounds) - 1, device=device), torch.tensor(bounds, device=device).diff())
     # Product-buffer slot of the first pair of each (chunk, offset), and the offset groups.
     base = []
     layouts = []

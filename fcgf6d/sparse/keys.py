@@ -43,16 +43,9 @@ def pack_keys(coords: Tensor) -> Tensor:
         if b_min < 0 or b_max > _MAX_BATCH:
             raise ValueError(f"batch index must be in [0, {_MAX_BATCH}], got [{b_min}, {b_max}]")
         if s_min < COORD_MIN or s_max > COORD_MAX:
-            raise ValueError(
-                f"voxel coordinates must be in [{COORD_MIN}, {COORD_MAX}], got [{s_min}, {s_max}]"
-            )
+            raise ValueError(f"voxel coordinates must be in [{COORD_MIN}, {COORD_MAX}], got [{s_min}, {s_max}]")
     shifted = c[:, 1:] + _AXIS_OFFSET
-    return (
-        (c[:, 0] << (3 * _AXIS_BITS))
-        | (shifted[:, 0] << (2 * _AXIS_BITS))
-        | (shifted[:, 1] << _AXIS_BITS)
-        | shifted[:, 2]
-    )
+    return (c[:, 0] << (3 * _AXIS_BITS)) | (shifted[:, 0] << (2 * _AXIS_BITS)) | (shifted[:, 1] << _AXIS_BITS) | shifted[:, 2]
 
 
 def unpack_keys(keys: Tensor) -> Tensor:

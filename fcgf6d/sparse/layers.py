@@ -39,26 +39,19 @@ class _ConvBase(nn.Module):
 
     def _check(self, x: SparseTensor) -> None:
         if x.num_channels != self.in_channels:
-            raise ValueError(
-                f"{type(self).__name__} expects {self.in_channels} channels, got {x.num_channels}"
-            )
+            raise ValueError(f"{type(self).__name__} expects {self.in_channels} channels, got {x.num_channels}")
 
     def _add_bias(self, out: Tensor) -> Tensor:
         return out if self.bias is None else out + self.bias.to(out.dtype)
 
     def extra_repr(self) -> str:
-        return (
-            f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
-            f"bias={self.bias is not None}"
-        )
+        return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, bias={self.bias is not None}"
 
 
 class SubMConv3d(_ConvBase):
     """Submanifold conv: output sites = input sites; odd kernel size (1, 3, 5, ...)."""
 
-    def __init__(
-        self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = False
-    ) -> None:
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = False) -> None:
         if kernel_size < 1 or kernel_size % 2 == 0:
             raise ValueError(f"SubMConv3d needs an odd kernel size, got {kernel_size}")
         super().__init__(in_channels, out_channels, kernel_size, bias)

@@ -39,13 +39,9 @@ class SparseTensor:
                 (used by the layers; pass None for new coordinates).
         """
         if coords.dim() != 2 or coords.shape[1] != 4:
-            raise ValueError(
-                f"coords must have shape (N, 4) [b, x, y, z], got {tuple(coords.shape)}"
-            )
+            raise ValueError(f"coords must have shape (N, 4) [b, x, y, z], got {tuple(coords.shape)}")
         if feats.dim() != 2 or feats.shape[0] != coords.shape[0]:
-            raise ValueError(
-                f"feats must have shape ({coords.shape[0]}, C), got {tuple(feats.shape)}"
-            )
+            raise ValueError(f"feats must have shape ({coords.shape[0]}, C), got {tuple(feats.shape)}")
         if coords.device != feats.device:
             raise ValueError(f"coords on {coords.device} but feats on {feats.device}")
         if coords.dtype.is_floating_point:
@@ -61,9 +57,7 @@ class SparseTensor:
     def replace_feats(self, feats: Tensor) -> SparseTensor:
         """The same sites (and cache) with new (N, C') features."""
         if feats.dim() != 2 or feats.shape[0] != self.feats.shape[0]:
-            raise ValueError(
-                f"feats must have shape ({self.feats.shape[0]}, C), got {tuple(feats.shape)}"
-            )
+            raise ValueError(f"feats must have shape ({self.feats.shape[0]}, C), got {tuple(feats.shape)}")
         return SparseTensor(self.coords, feats, self.stride, self.manager)
 
     def key_ordered(self) -> tuple[SparseTensor, Tensor | None]:
@@ -116,8 +110,7 @@ def cat(*tensors: SparseTensor) -> SparseTensor:
     for t in tensors[1:]:
         if t.manager is not first.manager or t.stride != first.stride:
             raise ValueError(
-                "cat needs tensors on the same coordinates (same manager and stride), "
-                f"got strides {first.stride} and {t.stride}"
+                f"cat needs tensors on the same coordinates (same manager and stride), got strides {first.stride} and {t.stride}"
             )
     dtype = first.feats.dtype
     for t in tensors[1:]:

@@ -44,15 +44,17 @@ def main(argv: list[str] | None = None) -> int:
         w, h = (int(x) for x in args.size.lower().split("x"))
         camera = camera.scaled(w, h)
     update["camera"] = camera
-    cfg = SynthConfig.model_validate({**cfg.model_dump(), **{k: v.model_dump() if hasattr(v, "model_dump") else v
-                                                             for k, v in update.items()}})
+    cfg = SynthConfig.model_validate(
+        {**cfg.model_dump(), **{k: v.model_dump() if hasattr(v, "model_dump") else v for k, v in update.items()}}
+    )
     objects = [int(x) for x in args.objects.split(",")] if args.objects else None
     start = time.perf_counter()
-    manifest = render_split(args.models, args.out, args.scenes, args.seed, cfg, objects, args.workers,
-                            progress=not args.no_progress)
+    manifest = render_split(args.models, args.out, args.scenes, args.seed, cfg, objects, args.workers, progress=not args.no_progress)
     took = time.perf_counter() - start
-    print(f"wrote {manifest['frames']} frames, {manifest['instances']} instances of objects "
-          f"{manifest['object_ids']} to {args.out} in {took:.1f} s ({manifest['frames'] / took:.2f} frames/s)")
+    print(
+        f"wrote {manifest['frames']} frames, {manifest['instances']} instances of objects "
+        f"{manifest['object_ids']} to {args.out} in {took:.1f} s ({manifest['frames'] / took:.2f} frames/s)"
+    )
     return 0
 
 

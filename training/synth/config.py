@@ -50,8 +50,9 @@ class CameraConfig(_Strict):
     def scaled(self, width: int, height: int) -> CameraConfig:
         """The same field of view at another resolution (for small test renders)."""
         sx, sy = width / self.width, height / self.height
-        return CameraConfig(width=width, height=height, fx=self.fx * sx, fy=self.fy * sy,
-                            cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5)
+        return CameraConfig(
+            width=width, height=height, fx=self.fx * sx, fy=self.fy * sy, cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5
+        )
 
 
 class LayoutConfig(_Strict):

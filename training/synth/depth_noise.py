@@ -28,8 +28,7 @@ def depth_edges(z_mm: np.ndarray, cfg: DepthNoiseConfig) -> np.ndarray:
     return jump > np.maximum(cfg.edge_min_mm, cfg.edge_rel * far)
 
 
-def kinect_depth(z_mm: np.ndarray, cos_incidence: np.ndarray, cfg: DepthNoiseConfig,
-                 rng: np.random.Generator) -> np.ndarray:
+def kinect_depth(z_mm: np.ndarray, cos_incidence: np.ndarray, cfg: DepthNoiseConfig, rng: np.random.Generator) -> np.ndarray:
     """Turn clean depth into a Kinect-like measurement.
 
     Args:

@@ -73,11 +73,13 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """Uniform random rotation (3, 3) float64 (normalised Gaussian quaternion)."""
     q = rng.standard_normal(4)
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _axis_angle(axis: Sequence[float] | np.ndarray, angle: float) -> np.ndarray:
@@ -160,8 +162,9 @@ def _object_rotation(rng: np.random.Generator, cfg: LayoutConfig) -> np.ndarray:
     return tilt @ _axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
 
 
-def _place(footprint: float, radius: float, placed: list[tuple[np.ndarray, float]], slack: float,
-           rng: np.random.Generator, attempts: int = 60) -> np.ndarray | None:
+def _place(
+    footprint: float, radius: float, placed: list[tuple[np.ndarray, float]], slack: float, rng: np.random.Generator, attempts: int = 60
+) -> np.ndarray | None:
     """An xy position within ``radius`` whose footprint circle overlaps no placed one (by > slack)."""
     for _ in range(attempts):
         r, phi = radius * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
@@ -195,18 +198,15 @@ def _room(rng: np.random.Generator, cfg: LayoutConfig, reach_mm: float) -> list[
         (np.array([[x0, y0, floor_z], [x1, y0, floor_z], [x1, y0, z1], [x0, y0, z1]]), [1.0, 0.0, 0.0]),
         (np.array([[x0, y1, floor_z], [x1, y1, floor_z], [x1, y1, z1], [x0, y1, z1]]), [1.0, 0.0, 0.0]),
     ]
-    parts.append(Part(*_quad(floor @ spin.T), planar=procedural_texture(rng), tile_mm=float(rng.uniform(300, 1500)),
-                      casts_shadow=False))
+    parts.append(Part(*_quad(floor @ spin.T), planar=procedural_texture(rng), tile_mm=float(rng.uniform(300, 1500)), casts_shadow=False))
     wall_tex, wall_tile = procedural_texture(rng), float(rng.uniform(500, 3000))
     for corners, along in walls:
         basis = np.stack([spin @ np.asarray(along), np.array([0.0, 0.0, 1.0])])
-        parts.append(Part(*_quad(corners @ spin.T), planar=wall_tex, planar_basis=basis, tile_mm=wall_tile,
-                          casts_shadow=False))
+        parts.append(Part(*_quad(corners @ spin.T), planar=wall_tex, planar_basis=basis, tile_mm=wall_tile, casts_shadow=False))
     return parts
 
 
-def sample_layout(catalogue: Sequence[ObjectModel], cfg: LayoutConfig, rng: np.random.Generator,
-                  reach_mm: float = 1500.0) -> Layout:
+def sample_layout(catalogue: Sequence[ObjectModel], cfg: LayoutConfig, rng: np.random.Generator, reach_mm: float = 1500.0) -> Layout:
     """Sample one table-top scene from ``catalogue``.
 
     Objects get an upright pose turned about the vertical and slightly tilted (or, with
@@ -238,8 +238,15 @@ def sample_layout(catalogue: Sequence[ObjectModel], cfg: LayoutConfig, rng: np.r
         placed.append((xy, footprint))
         t = np.array([xy[0] - centre_xy[0], xy[1] - centre_xy[1], -lo[2]])
         instances.append(Instance(obj.id, obj, R, t, part=len(parts)))
-        parts.append(Part((v + t).astype(np.float32), obj.faces, normals_w=np.einsum("ij,vj->vi", R, obj.vertex_normals).astype(np.float32),
-                          obj=obj, instance=len(instances) - 1))
+        parts.append(
+            Part(
+                (v + t).astype(np.float32),
+                obj.faces,
+                normals_w=np.einsum("ij,vj->vi", R, obj.vertex_normals).astype(np.float32),
+                obj=obj,
+                instance=len(instances) - 1,
+            )
+        )
         keep_out.append([*xy, (hi[2] - lo[2]) / 2, float(np.linalg.norm(hi - lo)) / 2])
     centre = np.array([*np.mean([c for c, _ in placed], axis=0), 0.0]) if placed else np.zeros(3)
     for _ in range(int(rng.integers(cfg.distractors_per_scene[0], cfg.distractors_per_scene[1] + 1))):
@@ -254,5 +261,4 @@ def sample_layout(catalogue: Sequence[ObjectModel], cfg: LayoutConfig, rng: np.r
         top = v[:, 2].max()
         keep_out.append([*xy, top / 2, float(np.hypot(footprint, top / 2))])
     parts += _room(rng, cfg, reach_mm)
-    return Layout(parts=parts, instances=instances, keep_out=np.asarray(keep_out, np.float64).reshape(-1, 4),
-                  centre=centre)
+    return Layout(parts=parts, instances=instances, keep_out=np.asarray(keep_out, np.float64).reshape(-1, 4), centre=centre)

@@ -1,6 +1,6 @@
 """Preview one frame of a BOP split: RGB | colourised depth | visible masks, side by side.
 
-    python -m training.synth.preview --split data/synth_lmo --scene 0 --image 0 --out frame.png [--scale 0.5]
+python -m training.synth.preview --split data/synth_lmo --scene 0 --image 0 --out frame.png [--scale 0.5]
 """
 
 from __future__ import annotations

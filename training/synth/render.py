@@ -99,9 +99,15 @@ def sample_view(layout: Layout, cfg: ViewConfig, rng: np.random.Generator) -> Vi
     R, t = look_at(eye, target, np.deg2rad(rng.uniform(-cfg.roll_max_deg, cfg.roll_max_deg)))
     lel, laz = np.deg2rad(rng.uniform(*cfg.light_elevation_deg)), rng.uniform(0, 2 * np.pi)
     light = np.array([np.cos(lel) * np.cos(laz), np.cos(lel) * np.sin(laz), np.sin(lel)])
-    return ViewParams(R_c_w=R, t_c_w=t, light_dir=light, ambient=float(rng.uniform(*cfg.ambient)),
-                      diffuse=float(rng.uniform(*cfg.diffuse)), tint=1.0 - cfg.tint_strength * rng.random(3),
-                      background=rng.random(3) * 0.8)
+    return ViewParams(
+        R_c_w=R,
+        t_c_w=t,
+        light_dir=light,
+        ambient=float(rng.uniform(*cfg.ambient)),
+        diffuse=float(rng.uniform(*cfg.diffuse)),
+        tint=1.0 - cfg.tint_strength * rng.random(3),
+        background=rng.random(3) * 0.8,
+    )
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
@@ -124,8 +130,7 @@ def _scene(parts: list[Part], nthreads: int) -> o3d.t.geometry.RaycastingScene:
 class SceneRenderer:
     """Renders views of one layout; holds its ray-casting scenes (state reused across views)."""
 
-    def __init__(self, layout: Layout, camera: CameraConfig, depth_cfg: DepthNoiseConfig,
-                 shadows: bool = True, nthreads: int = 0):
+    def __init__(self, layout: Layout, camera: CameraConfig, depth_cfg: DepthNoiseConfig, shadows: bool = True, nthreads: int = 0):
         self.layout, self.camera, self.depth_cfg = layout, camera, depth_cfg
         self.shadows, self.nthreads = shadows, nthreads
         self.K = camera.K
@@ -137,14 +142,20 @@ class SceneRenderer:
         self._instance_scenes: dict[int, o3d.t.geometry.RaycastingScene] = {}
         rows, cols = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float32)
         # Pixel centres at integer coordinates (OpenCV / BOP); z component 1 so t_hit is z-depth.
-        self._dirs_cam = np.stack([(cols - np.float32(camera.cx)) / np.float32(camera.fx),
-                                   (rows - np.float32(camera.cy)) / np.float32(camera.fy),
-                                   np.ones_like(rows)], axis=-1)
+        self._dirs_cam = np.stack(
+            [
+                (cols - np.float32(camera.cx)) / np.float32(camera.fx),
+                (rows - np.float32(camera.cy)) / np.float32(camera.fy),
+                np.ones_like(rows),
+            ],
+            axis=-1,
+        )
         self._inv_ray_norm = 1.0 / np.linalg.norm(self._dirs_cam.reshape(-1, 3), axis=1)
         self._rays = np.empty((camera.height * camera.width, 6), np.float32)
 
-    def _cast(self, scene: o3d.t.geometry.RaycastingScene, view: ViewParams,
-              window: tuple[slice, slice] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    def _cast(
+        self, scene: o3d.t.geometry.RaycastingScene, view: ViewParams, window: tuple[slice, slice] | None = None
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
         """Cast the pixel rays (inside ``window``): flat hit arrays, world directions (N, 3) f32, eye (3,).
 
         For the full image the directions live in a buffer that the next full-image cast overwrites.
@@ -188,9 +199,11 @@ class SceneRenderer:
         mask[window] = (hits["geometry_ids"] != self._invalid).reshape(mask[window].shape)
         return mask, bbox
 
-    def _shade(self, hits: dict[str, np.ndarray], hit: np.ndarray, dirs_w: np.ndarray, eye: np.ndarray,
-               view: ViewParams) -> tuple[np.ndarray, np.ndarray]:
+    def _shade(
+        self, hits: dict[str, np.ndarray], hit: np.ndarray, dirs_w: np.ndarray, eye: np.ndarray, view: ViewParams
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Lambertian colour (N, 3) f32 of the hit rays ``hit`` (N,) and |cos| of their incidence (N,)."""
+
         def take(a: np.ndarray) -> np.ndarray:  # a view when every ray hit (rooms with walls)
             return a if every else a[hit]
 
@@ -257,14 +270,19 @@ class SceneRenderer:
             visib = gid == inst.part
             mask |= visib  # float round-off between the two scenes must not leave visible pixels outside
             n_all, n_visib = int(mask.sum()), int(visib.sum())
-            instances.append(InstanceView(
-                obj_id=inst.obj_id,
-                R_m2c=view.R_c_w @ inst.R_wo,
-                t_m2c=view.R_c_w @ inst.t_wo + view.t_c_w,
-                mask=mask, mask_visib=visib,
-                bbox_obj=bbox_obj if bbox_obj is not None else _bbox(mask),
-                bbox_visib=_bbox(visib),
-                px_count_all=n_all, px_count_valid=int((mask & (depth > 0)).sum()), px_count_visib=n_visib,
-                visib_fract=n_visib / n_all if n_all else 0.0,
-            ))
+            instances.append(
+                InstanceView(
+                    obj_id=inst.obj_id,
+                    R_m2c=view.R_c_w @ inst.R_wo,
+                    t_m2c=view.R_c_w @ inst.t_wo + view.t_c_w,
+                    mask=mask,
+                    mask_visib=visib,
+                    bbox_obj=bbox_obj if bbox_obj is not None else _bbox(mask),
+                    bbox_visib=_bbox(visib),
+                    px_count_all=n_all,
+                    px_count_valid=int((mask & (depth > 0)).sum()),
+                    px_count_visib=n_visib,
+                    visib_fract=n_visib / n_all if n_all else 0.0,
+                )
+            )
         return Frame(rgb=rgb, depth_mm=depth, K=self.K.copy(), R_w2c=view.R_c_w, t_w2c=view.t_c_w, instances=instances)

@@ -35,8 +35,7 @@ MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
 
 
-def render_scene(catalogue: Sequence[ObjectModel], cfg: SynthConfig, seed: int, scene_id: int,
-                 nthreads: int = 0) -> Iterator[Frame]:
+def render_scene(catalogue: Sequence[ObjectModel], cfg: SynthConfig, seed: int, scene_id: int, nthreads: int = 0) -> Iterator[Frame]:
     """Yield ``cfg.frames_per_scene`` views of one random layout (deterministic in seed, scene_id).
 
     A view in which fewer than ``cfg.view.min_visible_objects`` instances are >= 10 % visible
@@ -66,8 +65,14 @@ def _dump(path: Path, data: dict[str, Any]) -> None:
 
 # Fast lossless PNG: the SUB filter with Huffman-only coding writes 3-4x faster than zlib's
 # default at a similar size; masks are 1-bit PNGs (read back as 0 / 255).
-_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
-             cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+_PNG_FAST = [
+    cv2.IMWRITE_PNG_COMPRESSION,
+    1,
+    cv2.IMWRITE_PNG_FILTER,
+    cv2.IMWRITE_PNG_FILTER_SUB,
+    cv2.IMWRITE_PNG_STRATEGY,
+    cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+]
 _PNG_MASK = [cv2.IMWRITE_PNG_BILEVEL, 1]
 
 
@@ -103,15 +108,26 @@ def write_scene(scene_dir: Path, frames: Iterator[Frame], on_frame: Callable[[],
             if pending is not None:
                 pending.result()  # one frame in flight at most; re-raises write errors
             pending = pool.submit(_write_images, scene_dir, im_id, frame)
-            cams[str(im_id)] = {"cam_K": _floats(frame.K), "depth_scale": 1.0,
-                                "cam_R_w2c": _floats(frame.R_w2c), "cam_t_w2c": _floats(frame.t_w2c)}
-            gts[str(im_id)] = [{"cam_R_m2c": _floats(inst.R_m2c), "cam_t_m2c": _floats(inst.t_m2c),
-                                "obj_id": int(inst.obj_id)} for inst in frame.instances]
-            infos[str(im_id)] = [{
-                "bbox_obj": inst.bbox_obj, "bbox_visib": inst.bbox_visib,
-                "px_count_all": inst.px_count_all, "px_count_valid": inst.px_count_valid,
-                "px_count_visib": inst.px_count_visib, "visib_fract": float(inst.visib_fract),
-            } for inst in frame.instances]
+            cams[str(im_id)] = {
+                "cam_K": _floats(frame.K),
+                "depth_scale": 1.0,
+                "cam_R_w2c": _floats(frame.R_w2c),
+                "cam_t_w2c": _floats(frame.t_w2c),
+            }
+            gts[str(im_id)] = [
+                {"cam_R_m2c": _floats(inst.R_m2c), "cam_t_m2c": _floats(inst.t_m2c), "obj_id": int(inst.obj_id)} for inst in frame.instances
+            ]
+            infos[str(im_id)] = [
+                {
+                    "bbox_obj": inst.bbox_obj,
+                    "bbox_visib": inst.bbox_visib,
+                    "px_count_all": inst.px_count_all,
+                    "px_count_valid": inst.px_count_valid,
+                    "px_count_visib": inst.px_count_visib,
+                    "visib_fract": float(inst.visib_fract),
+                }
+                for inst in frame.instances
+            ]
             per_object.update(int(inst.obj_id) for inst in frame.instances)
             n_inst += len(frame.instances)
             if on_frame is not None:
@@ -129,8 +145,9 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(models_dir: str, object_ids: list[int] | None, cfg_json: str, seed: int, out: str) -> None:
-    _WORKER.update(catalogue=load_catalogue(models_dir, object_ids=object_ids),
-                   cfg=SynthConfig.model_validate_json(cfg_json), seed=seed, out=Path(out))
+    _WORKER.update(
+        catalogue=load_catalogue(models_dir, object_ids=object_ids), cfg=SynthConfig.model_validate_json(cfg_json), seed=seed, out=Path(out)
+    )
 
 
 def _worker_scene(scene_id: int) -> tuple[int, dict[str, Any]]:
@@ -139,8 +156,16 @@ def _worker_scene(scene_id: int) -> tuple[int, dict[str, Any]]:
     return scene_id, write_scene(w["out"] / f"{scene_id:06d}", frames)
 
 
-def render_split(models_dir: str | Path, out: str | Path, scenes: int, seed: int, cfg: SynthConfig | None = None,
-                 object_ids: Sequence[int] | None = None, workers: int = 1, progress: bool = True) -> dict[str, Any]:
+def render_split(
+    models_dir: str | Path,
+    out: str | Path,
+    scenes: int,
+    seed: int,
+    cfg: SynthConfig | None = None,
+    object_ids: Sequence[int] | None = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Render ``scenes`` scenes of ``cfg.frames_per_scene`` frames each into the BOP split ``out``.
 
     ``workers`` > 1 renders scenes in that many processes (each ray-casting single-threaded).
@@ -173,9 +198,14 @@ def render_split(models_dir: str | Path, out: str | Path, scenes: int, seed: int
     for st in stats.values():
         per_object.update({int(k): v for k, v in st["per_object"].items()})
     manifest = {
-        "format": "bop", "generator": "training.synth", "format_version": FORMAT_VERSION,
-        "seed": seed, "models_dir": str(models_dir), "object_ids": [o.id for o in catalogue],
-        "scenes": scenes, "frames_per_scene": cfg.frames_per_scene,
+        "format": "bop",
+        "generator": "training.synth",
+        "format_version": FORMAT_VERSION,
+        "seed": seed,
+        "models_dir": str(models_dir),
+        "object_ids": [o.id for o in catalogue],
+        "scenes": scenes,
+        "frames_per_scene": cfg.frames_per_scene,
         "frames": sum(st["frames"] for st in stats.values()),
         "instances": sum(st["instances"] for st in stats.values()),
         "instances_per_object": {str(k): per_object[k] for k in sorted(per_object)},
@@ -183,6 +213,10 @@ def render_split(models_dir: str | Path, out: str | Path, scenes: int, seed: int
     }
     (out / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
     cam = cfg.camera
-    (out / "camera.json").write_text(json.dumps({"cx": cam.cx, "cy": cam.cy, "depth_scale": 1.0, "fx": cam.fx,
-                                                 "fy": cam.fy, "height": cam.height, "width": cam.width}, indent=2) + "\n")
+    (out / "camera.json").write_text(
+        json.dumps(
+            {"cx": cam.cx, "cy": cam.cy, "depth_scale": 1.0, "fx": cam.fx, "fy": cam.fy, "height": cam.height, "width": cam.width}, indent=2
+        )
+        + "\n"
+    )
     return manifest
