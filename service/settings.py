@@ -70,7 +70,9 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(2, ge=0, description="smallest Retry-After (seconds) of 503 overloaded answers; more when the queue is long")
     max_retry_after_s: int = Field(60, ge=0, description="largest Retry-After (seconds) of 503 overloaded answers")
     solve_workers: int = Field(2, ge=1, description="threads that decode, preprocess and solve requests")
-    cpu_threads: int | None = Field(None, ge=1, description="torch intra-op threads (default: torch's choice)")
+    # Torch runs in the device thread and in every solve thread, each with its own OpenMP team: a
+    # box-free request took 8-9 s through HTTP on 2 cores with torch's default, 4-5 s with 1 (docs/service.md).
+    cpu_threads: int | None = Field(1, ge=1, description="torch intra-op threads, process-wide (unset: torch's choice)")
 
     # Connections (uvicorn).
     max_connections: int = Field(256, ge=1, description="open connections + in-flight requests (uvicorn limit_concurrency); 503 above")
