@@ -48,7 +48,7 @@ from fcgf6d.frames import (
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search import CloudFeatures, ObjectSearch, more_confident, pose_result
 
-__all__ = ["Region", "SearchPolicy", "choose_instances"]
+__all__ = ["Region", "SearchPolicy", "accepts", "choose_instances"]
 
 Box = tuple[float, float, float, float]
 
@@ -205,10 +205,11 @@ class SearchPolicy:
                 if best is None:
                     break
                 pose = pose_result(entry, 0, best)
-                if found and not self._accepts(request, pose, len(accepted)):
+                accepted_here = accepts(pose.confidence, len(accepted), request.min_confidence, self.instance_threshold)
+                if found and not accepted_here:
                     break
                 found.append(pose)
-                if not self._accepts(request, pose, len(accepted)):
+                if not accepted_here:
                     break  # kept as the region's candidate; explains nothing yet
                 # Remove the scene points the pose explains, then look for another instance.
                 posed = search.obj_points @ pose.R.T + pose.t
@@ -217,11 +218,6 @@ class SearchPolicy:
             region.best, region.extra = (found[0], found[1:]) if found else (None, [])
             regions.append(region)
         return regions
-
-    def _accepts(self, request: _Request, pose: PoseResult, found_before: int) -> bool:
-        """The acceptance rule of every instance: at least `min_confidence`, and for second and
-        later instances of an object also the calibrated threshold."""
-        return pose.confidence >= request.min_confidence and (found_before == 0 or pose.confidence >= self.instance_threshold)
 
     # ------------------------------------------------------------------ plans
 
@@ -331,6 +327,12 @@ def _advance(plan: Plan, poses: list[PoseResult | None] | None) -> list[_CropReq
     return wanted
 
 
+def accepts(confidence: float, found_before: int, min_confidence: float, instance_threshold: float) -> bool:
+    """The acceptance rule of every instance: at least `min_confidence`, and for second and later
+    instances of an object (`found_before` > 0) also the calibrated threshold."""
+    return confidence >= min_confidence and (found_before == 0 or confidence >= instance_threshold)
+
+
 def choose_instances(
     entry: ObjectEntry, candidates: Sequence[PoseResult | None], max_instances: int, min_confidence: float, instance_threshold: float
 ) -> list[PoseResult]:
@@ -339,7 +341,7 @@ def choose_instances(
     found twice), the first at least `min_confidence`, later ones also at least `instance_threshold`."""
     chosen: list[PoseResult] = []
     for pose in sorted((p for p in candidates if p is not None), key=lambda p: -p.confidence):
-        if len(chosen) == max_instances or pose.confidence < min_confidence or (chosen and pose.confidence < instance_threshold):
+        if len(chosen) == max_instances or not accepts(pose.confidence, len(chosen), min_confidence, instance_threshold):
             break
         if any(np.linalg.norm(pose.t - kept.t) < 0.5 * entry.diameter_mm for kept in chosen):
             continue
