@@ -252,9 +252,10 @@ class PoseEstimator:
         poses, not_found, timings = self.policy.solve(
             scene, scene_feats, [(e, boxes.get(e.id)) for e in entries], max_instances, min_confidence, refine, should_stop
         )
-        # The optional stages exist only where they can run.
+        # The optional stages exist only where they can run: re-centred and fallback crops are cut
+        # for boxed regions, proposal crops for unboxed objects.
         unboxed = scene.proposals is not None and any(e.id not in boxes for e in entries)
-        can_cut = scene.crop_source is not None
+        can_cut = scene.crop_source is not None and any(e.id in boxes for e in entries)
         for stage, runs in (
             ("refine", refine),
             ("recentre", self.cfg.recentre and can_cut),
