@@ -30,7 +30,7 @@ def _documented(default: object, cell: str) -> bool:
     """Whether a table cell states `default` (its first word; unset / library defaults in words)."""
     first = cell.split(" ")[0].strip("`")
     if default is None:
-        return first in {"unset", "torch", "`model_store.default_root()`"} or "default" in cell
+        return first in {"unset", "torch", "model_store.default_root()"} or "default" in cell
     if isinstance(default, bool):
         return first == str(default).lower()
     if isinstance(default, (int, float)):

@@ -363,6 +363,19 @@ def test_a_doubtful_crop_falls_back_to_crops_at_other_centres(scene) -> None:
     np.testing.assert_allclose(kept.t, confident.t, atol=1e-6)
 
 
+def _count_policy_passes(estimator: PoseEstimator) -> list[list[int]]:
+    """Record the object ids of each network pass the search policy makes after round 0."""
+    passes: list[list[int]] = []
+    network = estimator._cloud_features
+
+    def counted(clouds):
+        passes.append([c.object_id for c in clouds])
+        return network(clouds)
+
+    estimator.policy.cloud_features = counted
+    return passes
+
+
 def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
     """The crops a round asks for (a doubtful box's fallback crops, an unsettled unboxed object's
     next proposal) go through the scene network together, in one batched pass per round."""
@@ -391,14 +404,7 @@ def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
         whole=torch.zeros((0, FEATURE_DIM)),
         crops=[torch.from_numpy((noise / np.sqrt(FEATURE_DIM)).astype(np.float32)), oracle(prepared.crops[1])],
     )
-    passes: list[list[int]] = []
-    network = estimator._cloud_features
-
-    def counted(clouds):
-        passes.append([c.object_id for c in clouds])
-        return network(clouds)
-
-    estimator.policy.cloud_features = counted
+    passes = _count_policy_passes(estimator)
     _, _, timings = estimator.solve(prepared, feats, objects=[twice, other], detections=[det])
     fallback_crops = len(cfg.fallback_ray_quantiles) + len(cfg.fallback_depth_bands)
     assert len(passes) == 1, passes  # fallback and the next proposal, in one pass
@@ -425,11 +431,9 @@ def test_later_proposals_need_colour_evidence(scene) -> None:
         estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
         prepared = estimator.prepare(rgbd, [], objects=asked)
         feats = estimator.scene_features([prepared])[0]
-        network = estimator._cloud_features
-        calls: list[int] = []
-        estimator.policy.cloud_features = lambda clouds, calls=calls, network=network: calls.append(len(clouds)) or network(clouds)
+        calls = _count_policy_passes(estimator)
         regions, _ = estimator.policy.search(prepared, feats, [(bundle.objects[i], None) for i in asked], 1, 0.0, False)
-        passes[min_score] = sum(calls)
+        passes[min_score] = sum(len(objects) for objects in calls)
         searched = {oid: len(r) for oid, r in regions.items()}
         if min_score > 0:
             assert all(n == 1 for n in searched.values()), searched
