@@ -119,7 +119,9 @@ def cached_samples(estimator: PoseEstimator, split: str | Path, seed: int, max_f
     if cache is None:
         return collect_samples(estimator, split, seed, max_frames)
     bundle = estimator.bundle
-    path = cache / f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}.json"
+    # The feature count in the name: samples collected before a feature was added are not reused.
+    name = f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}-f{len(FEATURE_NAMES)}.json"
+    path = cache / name
     if path.is_file():
         return [Sample(tuple(s["features"]), bool(s["right"]), s["kind"]) for s in json.loads(path.read_text())]
     samples = collect_samples(estimator, split, seed, max_frames)

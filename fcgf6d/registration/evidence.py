@@ -14,6 +14,8 @@ surface, where the camera sees through them | ~0 |
 | ``log_visible_points`` | log(1 + visible model points with a measured depth) | high enough to trust the two shares |
 | ``colour_agreement`` | share of the depth-agreeing points whose image chromaticity matches the model's | high |
 | ``normal_agreement`` | mean abs cosine between model and depth-map normals at those points | high |
+| ``outline_continuity`` | share of a ring just outside the posed outline where the measured surface
+carries on at the model's depth (`fcgf6d.registration.outline`) | low |
 
 Occlusion by other objects lowers ``surface_agreement`` but not ``free_space_violation``: a
 model point behind the measured surface may be hidden, one in front of it cannot be there.
@@ -30,6 +32,7 @@ from scipy.spatial import cKDTree
 from .appearance import appearance_agreement
 from .config import Registration
 from .icp import facing_camera
+from .outline import NO_EVIDENCE, outline_continuity
 
 __all__ = [
     "FEATURE_NAMES",
@@ -52,8 +55,10 @@ FEATURE_NAMES: tuple[str, ...] = (
     "log_visible_points",
     "colour_agreement",
     "normal_agreement",
+    "outline_continuity",
 )
-# The features of checkpoints calibrated before the appearance cues (lmo@1-12).
+# The features of checkpoints calibrated before the appearance cues (lmo@1-12); lmo@13-14 use
+# the first 8 (no outline).
 GEOMETRIC_FEATURE_NAMES: tuple[str, ...] = FEATURE_NAMES[:6]
 
 
@@ -189,6 +194,7 @@ class PoseEvidence:
     n_visible: int
     colour_agreement: float = 0.0
     normal_agreement: float = 0.0
+    outline_continuity: float = NO_EVIDENCE
 
 
 @dataclass(frozen=True)
@@ -214,7 +220,8 @@ def pose_evidence(
     observation: Observation | None = None,
 ) -> PoseEvidence:
     """Registration statistics plus the visible-surface agreement of the final pose, and with
-    `colors` and `observation` its appearance agreement (`fcgf6d.registration.appearance`).
+    `colors` and `observation` its appearance agreement (`fcgf6d.registration.appearance`), and
+    its outline evidence (`fcgf6d.registration.outline`).
 
     Args:
         registration: the RANSAC result (inlier statistics).
@@ -224,8 +231,10 @@ def pose_evidence(
         spacing_mm: the model points' `point_spacing_mm`, if known.
         colors: (N, 3) model colours in [0, 1]; observation: the frame's image and normals.
     """
-    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
+    spacing = point_spacing_mm(np.asarray(points_mm, np.float64)) if spacing_mm is None else spacing_mm
+    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing)
     R = np.asarray(R, dtype=np.float64)
+    outline = NO_EVIDENCE
     agree_ratio = violation_ratio = colour = normal = 0.0
     n_visible = 0
     if visible is not None:
@@ -239,6 +248,7 @@ def pose_evidence(
                 np.asarray(colors)[on], normals_cam, rows[agree], cols[agree], observation.rgb, observation.normal_map
             )
             colour, normal = looks.colour_agreement, looks.normal_agreement
+        outline = outline_continuity(points_mm, R, t, depth_mm, K, tol_mm, _splat_size(spacing, K, float(np.median(z))))
     return PoseEvidence(
         inlier_count=registration.inlier_count,
         inlier_ratio=registration.inlier_ratio,
@@ -248,6 +258,7 @@ def pose_evidence(
         n_visible=n_visible,
         colour_agreement=colour,
         normal_agreement=normal,
+        outline_continuity=outline,
     )
 
 
@@ -265,6 +276,7 @@ def features_from_evidence(evidence: PoseEvidence, inlier_distance_mm: float) ->
             np.log1p(evidence.n_visible),
             evidence.colour_agreement,
             evidence.normal_agreement,
+            evidence.outline_continuity,
         ],
         dtype=np.float64,
     )
