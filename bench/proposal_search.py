@@ -131,10 +131,15 @@ def main() -> int:
     parser.add_argument("--estimator", default="{}", help="estimator settings over the checkpoint's, JSON (per-crop search)")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--traces", type=Path, default=None, help="also write the per-object traces here (JSON)")
+    parser.add_argument(
+        "--confidence", type=Path, default=None, help="a confidence section (python -m training.calibrate --json) over the checkpoint's"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     overrides = parse_estimator_settings(args.estimator)
     bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model, "cpu")
+    if args.confidence is not None:  # a fresh calibration, tried before it is published
+        bundle = dataclasses.replace(bundle, manifest={**bundle.manifest, "confidence": json.loads(args.confidence.read_text())})
     # Every proposal searched: no stop (a confidence never reaches 1), max_rank of them per object.
     cfg = EstimatorConfig.model_validate(
         {**overrides, "proposals_per_object": args.max_rank, "proposals_per_neutral_object": args.max_rank, "proposal_stop_confidence": 1.0}
@@ -144,6 +149,8 @@ def main() -> int:
     frames = max(totals["frames"], 1.0)
     per_crop_ms = (totals["registration_ms"] + totals["proposal_crops_ms"]) / max(totals["crops"], 1.0)
     base = {"split": str(args.split), "model": args.model, "estimator": overrides, "max_rank": args.max_rank}
+    if args.confidence is not None:
+        base["confidence"] = str(args.confidence)
     records = [record("proposal_search", base, "ms_per_crop", per_crop_ms)]
     print(
         f"{int(frames)} frames, {int(totals['crops'])} crops searched; per frame: "

@@ -465,6 +465,28 @@ def test_logistic_fit_recovers_calibrated_probabilities() -> None:
     assert model.bias == pytest.approx(0.5, abs=0.15)
 
 
+def test_monotone_fit_leaves_out_a_feature_whose_weight_contradicts_it() -> None:
+    """Visible points that, by a quirk of the sample, come with wrong poses get a negative weight
+    in a plain fit: a pose seen through fewer points would score higher. The monotone fit leaves
+    that feature out and keeps the others with their signs."""
+    rng = np.random.default_rng(7)
+    n = 2000
+    agreement = rng.uniform(0, 1, n)
+    y = (rng.random(n) < 1 / (1 + np.exp(-(8 * agreement - 4)))).astype(float)
+    visible = np.where(y > 0, rng.normal(5.0, 0.3, n), rng.normal(5.6, 0.3, n))  # the quirk
+    violation = np.where(y > 0, rng.uniform(0, 0.1, n), rng.uniform(0, 0.4, n))
+    x = np.column_stack([agreement, violation, visible])
+    names = ("surface_agreement", "free_space_violation", "log_visible_points")
+    plain = ConfidenceModel.fit(x, y, feature_names=names)
+    assert plain.weights[2] < 0
+    monotone = ConfidenceModel.fit(x, y, feature_names=names, monotone=True)
+    assert monotone.feature_names == names[:2]
+    assert monotone.weights[0] > 0 > monotone.weights[1]
+    # A sign-consistent fit is the plain one.
+    consistent = ConfidenceModel.fit(x[:, :2], y, feature_names=names[:2], monotone=True)
+    np.testing.assert_allclose(consistent.weights, ConfidenceModel.fit(x[:, :2], y, feature_names=names[:2]).weights)
+
+
 def test_confidence_model_validation() -> None:
     with pytest.raises(ValueError, match="weights"):
         ConfidenceModel(weights=(1.0, 2.0), bias=0.0)

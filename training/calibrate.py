@@ -253,8 +253,16 @@ def calibrate(
     labels = np.array([s.right for s in fit_samples], bool)
     if not 0 < labels.sum() < len(labels):
         raise ValueError(f"the calibration splits gave {int(labels.sum())} right of {len(labels)} poses: both outcomes are needed")
-    model = ConfidenceModel.fit(np.array([s.features for s in fit_samples]), labels.astype(np.float64), feature_names=feature_names)
-    report: dict[str, Any] = {"splits": [str(s) for s in splits], "seed": seed, "fit": score_samples(model, fit_samples)}
+    # Monotone: a feature whose weight would contradict its meaning is left out (FEATURE_SIGNS).
+    x = np.array([s.features for s in fit_samples])
+    model = ConfidenceModel.fit(x, labels.astype(np.float64), feature_names=feature_names, monotone=True)
+    left_out = [n for n in feature_names if n not in model.feature_names]
+    report: dict[str, Any] = {
+        "splits": [str(s) for s in splits],
+        "seed": seed,
+        "left_out": left_out,
+        "fit": score_samples(model, fit_samples),
+    }
     if samples_out is not None:
         samples_out["fit"] = fit_samples
     section: dict[str, Any] = {"model": model.model_dump(mode="json"), "threshold": THRESHOLD, "calibration": report}

@@ -13,6 +13,7 @@ from .confidence import ConfidenceModel, roc_auc
 from .appearance import depth_normals
 from .evidence import (
     FEATURE_NAMES,
+    FEATURE_SIGNS,
     GEOMETRIC_FEATURE_NAMES,
     Observation,
     PoseEvidence,
@@ -28,6 +29,7 @@ from .register import refit_batch, register, register_hypotheses
 
 __all__ = [
     "FEATURE_NAMES",
+    "FEATURE_SIGNS",
     "GEOMETRIC_FEATURE_NAMES",
     "ConfidenceModel",
     "Observation",

@@ -8,7 +8,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, model_validator
 from scipy.special import expit, log_expit
 
-from .evidence import FEATURE_NAMES, GEOMETRIC_FEATURE_NAMES
+from .evidence import FEATURE_NAMES, FEATURE_SIGNS, GEOMETRIC_FEATURE_NAMES
 
 __all__ = ["ConfidenceModel", "roc_auc"]
 
@@ -84,6 +84,7 @@ class ConfidenceModel(BaseModel):
         l2: float = 1e-2,
         feature_names: Sequence[str] = FEATURE_NAMES,
         max_iter: int = 100,
+        monotone: bool = False,
     ) -> ConfidenceModel:
         """Newton's method on the mean log-loss + ``l2 / 2 * |w|^2`` (bias not penalised).
 
@@ -93,11 +94,31 @@ class ConfidenceModel(BaseModel):
             l2: regularisation strength on standardised features (> 0 keeps separable data finite).
             feature_names: d names, stored with the model.
             max_iter: Newton steps at most.
+            monotone: every weight must have its feature's sign (`FEATURE_SIGNS`): while one has
+                the other sign, the feature with the largest such standardised weight is left out
+                and the rest refitted. The model then names only the features it kept.
         """
+        names = list(feature_names)
+        x = np.asarray(features, dtype=np.float64)
+        if x.ndim == 2 and x.shape[1] == len(FEATURE_NAMES) != len(names):
+            x = x[:, [FEATURE_NAMES.index(n) for n in names]]
+        while True:
+            model = cls._fit_once(x, labels, l2, names, max_iter)
+            scale = x.std(0)
+            wrong = [i for i, (n, w) in enumerate(zip(names, model.weights)) if monotone and w * FEATURE_SIGNS.get(n, 0) < 0]
+            if not wrong:
+                return model
+            drop = max(wrong, key=lambda i: abs(model.weights[i] * scale[i]))
+            x = np.delete(x, drop, axis=1)
+            del names[drop]
+            if not names:
+                raise ValueError("no feature keeps its expected sign: the labels do not follow the evidence")
+
+    @classmethod
+    def _fit_once(cls, features: np.ndarray, labels: np.ndarray, l2: float, feature_names: Sequence[str], max_iter: int) -> ConfidenceModel:
+        """One unconstrained fit (see `fit`) of rows (n, d) in `feature_names` order."""
         x = np.asarray(features, dtype=np.float64)
         y = np.asarray(labels, dtype=np.float64).reshape(-1)
-        if x.ndim == 2 and x.shape[1] == len(FEATURE_NAMES) != len(feature_names):
-            x = x[:, [FEATURE_NAMES.index(n) for n in feature_names]]
         if x.ndim != 2 or x.shape[0] != y.shape[0]:
             raise ValueError(f"features must be (n, d) with n = len(labels) = {y.shape[0]}, got {x.shape}")
         if len(feature_names) != x.shape[1]:

@@ -36,6 +36,7 @@ from .outline import NO_EVIDENCE, outline_continuity
 
 __all__ = [
     "FEATURE_NAMES",
+    "FEATURE_SIGNS",
     "GEOMETRIC_FEATURE_NAMES",
     "Observation",
     "PoseEvidence",
@@ -57,6 +58,21 @@ FEATURE_NAMES: tuple[str, ...] = (
     "normal_agreement",
     "outline_continuity",
 )
+# The direction in which each feature speaks for a pose (the table above): +1 high, -1 low. A
+# calibrated weight of the other sign is an artefact of correlated features, and it extrapolates
+# badly (a negative weight on log_visible_points made a pose seen through 9 points confident on a
+# real frame), so `ConfidenceModel.fit(monotone=True)` leaves such features out.
+FEATURE_SIGNS: dict[str, int] = {
+    "log_inlier_count": 1,
+    "inlier_ratio": 1,
+    "rmse_rel": -1,
+    "surface_agreement": 1,
+    "free_space_violation": -1,
+    "log_visible_points": 1,
+    "colour_agreement": 1,
+    "normal_agreement": 1,
+    "outline_continuity": -1,
+}
 # The features of checkpoints calibrated before the appearance cues (lmo@1-12); lmo@13-14 use
 # the first 8 (no outline).
 GEOMETRIC_FEATURE_NAMES: tuple[str, ...] = FEATURE_NAMES[:6]
