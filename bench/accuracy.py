@@ -12,6 +12,7 @@ RRE, RTE per object and on average, and latency per object.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -78,6 +79,9 @@ def main() -> int:
         "--estimator", default=None, help="estimator settings over the checkpoint's tuned ones, JSON, e.g. '{\"hypotheses\": 1}'"
     )
     parser.add_argument("--json", default=None)
+    parser.add_argument(
+        "--confidence", type=Path, default=None, help="a confidence section (python -m training.calibrate --json) over the checkpoint's"
+    )
     args = parser.parse_args()
     try:
         overrides = parse_estimator_settings(args.estimator) if args.estimator else {}
@@ -86,6 +90,8 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     store = ModelStore(args.store or default_root())
     bundle = load_bundle_from_store(store, args.model, "cpu")
+    if args.confidence is not None:  # a fresh calibration, tried before it is published
+        bundle = bundle.with_confidence(json.loads(args.confidence.read_text()))
     cfg = EstimatorConfig(**overrides) if overrides else None
     records = []
     for prior in args.prior:
@@ -96,6 +102,8 @@ def main() -> int:
             "threads": args.threads,
             "estimator": PoseEstimator(bundle, cfg).cfg.model_dump(mode="json"),
         }
+        if args.confidence is not None:
+            params["confidence"] = str(args.confidence)
         reports = {"fcgf6d": evaluate_bundle(bundle, args.split, cfg, prior=prior, max_frames=args.max_frames)}
         if not args.skip_baseline:
             reports["fpfh_ransac_icp"] = evaluate_fpfh(bundle, args.split, prior, args.max_frames)

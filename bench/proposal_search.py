@@ -139,7 +139,7 @@ def main() -> int:
     overrides = parse_estimator_settings(args.estimator)
     bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model, "cpu")
     if args.confidence is not None:  # a fresh calibration, tried before it is published
-        bundle = dataclasses.replace(bundle, manifest={**bundle.manifest, "confidence": json.loads(args.confidence.read_text())})
+        bundle = bundle.with_confidence(json.loads(args.confidence.read_text()))
     # Every proposal searched: no stop (a confidence never reaches 1), max_rank of them per object.
     cfg = EstimatorConfig.model_validate(
         {**overrides, "proposals_per_object": args.max_rank, "proposals_per_neutral_object": args.max_rank, "proposal_stop_confidence": 1.0}

@@ -8,6 +8,7 @@ and `objects.json` (catalogue). This module turns those tensors plus the manifes
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from dataclasses import dataclass, field
@@ -115,6 +116,13 @@ class ModelBundle:
         if key not in self.objects:
             raise KeyError(f"unknown object id {key}; known: {sorted(self.objects)}")
         return self.objects[key]
+
+    def with_confidence(self, section: dict[str, Any]) -> ModelBundle:
+        """This bundle with another confidence section (`python -m training.calibrate --json`)
+        in its manifest: a calibration tried before it is published. The networks are shared."""
+        if not isinstance(section, dict) or "model" not in section:
+            raise ValueError("a confidence section is a JSON object with a 'model' (and 'threshold')")
+        return dataclasses.replace(self, manifest={**self.manifest, "confidence": section})
 
 
 def bundle_files(

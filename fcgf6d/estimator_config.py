@@ -45,6 +45,10 @@ class EstimatorConfig(BaseModel):
     # with top-8 matching in crops it lifted ADD(S)-0.1d on the calibration split from 0.37 to
     # 0.46-0.50 (lmo@2 networks, GT boxes, three RANSAC seeds).
     sampling: Literal["uniform", "compatible"] = "compatible"
+    # The confidence features a scored pose computes: those the checkpoint's confidence model
+    # uses ("model": the service; a feature it does not name holds its no-evidence value), or
+    # every one (`FEATURE_NAMES`: calibration collects them all to fit a new model).
+    evidence_features: Literal["model", "all"] = "model"
     # Objects solved at once in threads (matching, RANSAC and verification of one object per
     # thread; the RANSAC's CPU ops are single-threaded by design, see ransac_torch).
     solve_threads: int = Field(1, ge=1, le=64)

@@ -54,6 +54,8 @@ class ObjectSearch:
         self.obj_normals = entry.normals.cpu().numpy().astype(np.float64)
         self.obj_colors = entry.colors.cpu().numpy().astype(np.float64)
         self.spacing_mm = point_spacing_mm(self.obj_points)  # once per object, not once per scored pose
+        # The outline check only where it is scored or collected (about 0.5 ms per scored pose).
+        self.outline = cfg.evidence_features == "all" or "outline_continuity" in confidence_model.feature_names
         lo, hi = self.obj_points.min(0), self.obj_points.max(0)
         self.box_centre_mm = 0.5 * (lo + hi)  # where training centred its crops, in model coordinates
         voxel = bundle.preprocess.voxel_mm
@@ -112,6 +114,7 @@ class ObjectSearch:
             spacing_mm=self.spacing_mm,
             colors=self.obj_colors,
             observation=scene.observation(),
+            outline=self.outline,
         )
         return float(self.confidence_model(features)), R, t, features, reg.inlier_count
 

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fcgf6d.estimator import PoseEstimator
-from fcgf6d.registration import FEATURE_NAMES, ConfidenceModel
+from fcgf6d.estimator import Frame, PoseEstimator
+from fcgf6d.registration import FEATURE_NAMES, FEATURE_SIGNS, ConfidenceModel
+from fcgf6d.registration.outline import NO_EVIDENCE
 from model_store import ModelStore, default_root
+from training.bop import BopSplit
 from training.calibrate import SAMPLE_KINDS, calibrate, collect_samples, score_samples
 from training.evaluate import load_bundle_from_store
 
@@ -33,6 +35,20 @@ def test_samples_are_reproducible_from_their_seed(production, one_frame_split, b
     assert {s.kind for s in boxed_samples} <= set(BOXED) and all(len(s.features) == len(FEATURE_NAMES) for s in boxed_samples)
 
 
+def test_samples_hold_every_feature_while_the_service_computes_only_its_models(production, one_frame_split, boxed_samples) -> None:
+    """The outline check runs for calibration whatever the served model scores; the service runs
+    it only when its confidence model names it (else the feature holds its no-evidence 0.5)."""
+    column = FEATURE_NAMES.index("outline_continuity")
+    assert any(s.features[column] != NO_EVIDENCE for s in boxed_samples)
+    sample = BopSplit(one_frame_split)[0]
+    poses = production.estimate(Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)).poses
+    assert poses
+    if "outline_continuity" in production.confidence_model.feature_names:
+        assert any(p.evidence[column] != NO_EVIDENCE for p in poses)
+    else:
+        assert all(p.evidence[column] == NO_EVIDENCE for p in poses)
+
+
 def test_decoy_boxes_score_below_the_threshold_and_true_boxes_above(production, boxed_samples) -> None:
     threshold = production.instance_threshold
     scores = production.confidence_model.predict(np.array([s.features for s in boxed_samples]))
@@ -55,6 +71,10 @@ def test_the_fit_is_reproducible_and_reports_each_kind(production, one_frame_spl
     assert set(report["per_kind"]) <= set(SAMPLE_KINDS) and "true_box" in report["per_kind"]
     assert report["samples"] == sum(k["samples"] for k in report["per_kind"].values())
     assert 0.5 <= report["roc_auc"] <= 1.0
+    # Monotone: every weight kept speaks for its feature's side; the rest are listed as left out.
+    model = ConfidenceModel.model_validate(first["model"])
+    assert all(w * FEATURE_SIGNS[n] >= 0 for n, w in zip(model.feature_names, model.weights))
+    assert sorted(first["calibration"]["left_out"] + list(model.feature_names)) == sorted(FEATURE_NAMES)
 
 
 def test_score_samples_counts_confident_wrong_answers() -> None:

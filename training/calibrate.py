@@ -24,7 +24,6 @@ visible box, and with no boxes.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
@@ -142,6 +141,9 @@ def collect_samples(
     from training.bop import BopSplit
 
     kinds = set(kinds)
+    # Every feature, whichever the estimator's confidence model scores: the new fit may use any.
+    if estimator.cfg.evidence_features != "all":
+        estimator = PoseEstimator(estimator.bundle, estimator.cfg.model_copy(update={"evidence_features": "all"}))
     bundle = estimator.bundle
     reader = BopSplit(split)
     rng = np.random.default_rng(seed)
@@ -267,7 +269,7 @@ def calibrate(
         samples_out["fit"] = fit_samples
     section: dict[str, Any] = {"model": model.model_dump(mode="json"), "threshold": THRESHOLD, "calibration": report}
     # The new confidence in the searches that follow (the caller's bundle keeps its own).
-    scored = PoseEstimator(dataclasses.replace(bundle, manifest={**bundle.manifest, "confidence": section}))
+    scored = PoseEstimator(bundle.with_confidence(section))
     if eval_split is not None:
         held_out = cached_samples(scored, eval_split, seed + 1000, eval_max_frames, None)
         report["held_out"] = {"split": str(eval_split), **score_samples(model, held_out)}

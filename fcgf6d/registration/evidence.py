@@ -234,6 +234,7 @@ def pose_evidence(
     spacing_mm: float | None = None,
     colors: np.ndarray | None = None,
     observation: Observation | None = None,
+    outline: bool = True,
 ) -> PoseEvidence:
     """Registration statistics plus the visible-surface agreement of the final pose, and with
     `colors` and `observation` its appearance agreement (`fcgf6d.registration.appearance`), and
@@ -246,11 +247,12 @@ def pose_evidence(
         depth_mm: (H, W) measured depth, mm; K: (3, 3) intrinsics; tol_mm: depth tolerance.
         spacing_mm: the model points' `point_spacing_mm`, if known.
         colors: (N, 3) model colours in [0, 1]; observation: the frame's image and normals.
+        outline: compute ``outline_continuity`` (else it keeps its no-evidence value, 0.5).
     """
     spacing = point_spacing_mm(np.asarray(points_mm, np.float64)) if spacing_mm is None else spacing_mm
     visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing)
     R = np.asarray(R, dtype=np.float64)
-    outline = NO_EVIDENCE
+    outline_share = NO_EVIDENCE
     agree_ratio = violation_ratio = colour = normal = 0.0
     n_visible = 0
     if visible is not None:
@@ -264,7 +266,8 @@ def pose_evidence(
                 np.asarray(colors)[on], normals_cam, rows[agree], cols[agree], observation.rgb, observation.normal_map
             )
             colour, normal = looks.colour_agreement, looks.normal_agreement
-        outline = outline_continuity(points_mm, R, t, depth_mm, K, tol_mm, _splat_size(spacing, K, float(np.median(z))))
+        if outline:
+            outline_share = outline_continuity(points_mm, R, t, depth_mm, K, tol_mm, _splat_size(spacing, K, float(np.median(z))))
     return PoseEvidence(
         inlier_count=registration.inlier_count,
         inlier_ratio=registration.inlier_ratio,
@@ -274,7 +277,7 @@ def pose_evidence(
         n_visible=n_visible,
         colour_agreement=colour,
         normal_agreement=normal,
-        outline_continuity=outline,
+        outline_continuity=outline_share,
     )
 
 
@@ -311,6 +314,7 @@ def confidence_features(
     spacing_mm: float | None = None,
     colors: np.ndarray | None = None,
     observation: Observation | None = None,
+    outline: bool = True,
 ) -> np.ndarray:
     """``FEATURE_NAMES``-ordered float64 vector (8,) of one pose: ``pose_evidence`` + features.
 
@@ -325,8 +329,9 @@ def confidence_features(
             taken over another count than ``register`` saw (e.g. pairs filtered before it).
         spacing_mm: the model points' `point_spacing_mm`, if known (saves a KD-tree per pose).
         colors, observation: for the appearance features (0 without them).
+        outline: compute ``outline_continuity`` (0.5, no evidence, when False).
     """
-    evidence = pose_evidence(registration, points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm, colors, observation)
+    evidence = pose_evidence(registration, points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm, colors, observation, outline)
     if n_pairs is not None:
         if n_pairs < registration.inlier_count:
             raise ValueError(f"n_pairs={n_pairs} is below the inlier count {registration.inlier_count}")
