@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fcgf6d.registration import depth_normals
 from fcgf6d.registration.outline import NO_EVIDENCE, outline_continuity
 
 pytestmark = pytest.mark.unit
@@ -55,6 +56,30 @@ def test_a_support_under_the_object_continues_only_its_lower_edge() -> None:
     assert 0.1 < share < 0.5
 
 
+def test_a_support_meeting_the_object_at_an_angle_is_a_crease_not_a_continuation() -> None:
+    points = _square_patch()
+    scene = np.full((120, 160), 1200.0, np.float32)
+    mask = _patch_mask(points)
+    scene[mask] = 800.0
+    bottom = np.flatnonzero(mask.any(1)).max()
+    scene[bottom + 1 :, :] = 800.0  # continuous in depth below the object
+    normals = np.zeros((120, 160, 3), np.float32)
+    normals[...] = (0.0, 0.0, -1.0)
+    tilted = np.deg2rad(60.0)
+    normals[bottom + 1 :, :] = (0.0, -np.sin(tilted), -np.cos(tilted))  # a table seen at 60 degrees
+    by_depth = outline_continuity(points, np.eye(3), POSE_T, scene, K, tol_mm=10.0)
+    assert by_depth > 0.1
+    assert outline_continuity(points, np.eye(3), POSE_T, scene, K, tol_mm=10.0, normal_map=normals) == pytest.approx(0.0)
+    # The same plane carrying on (normals alike) still continues; unknown normals never do.
+    flat = np.broadcast_to(np.array([0.0, 0.0, -1.0], np.float32), (120, 160, 3))
+    assert outline_continuity(points, np.eye(3), POSE_T, scene, K, tol_mm=10.0, normal_map=flat) == pytest.approx(by_depth)
+    wall = np.full((120, 160), 800.0, np.float32)
+    assert outline_continuity(points, np.eye(3), POSE_T, wall, K, tol_mm=10.0, normal_map=flat) == pytest.approx(1.0)
+    assert outline_continuity(points, np.eye(3), POSE_T, wall, K, tol_mm=10.0, normal_map=np.zeros((120, 160, 3))) == 0.0
+    with pytest.raises(ValueError, match="normal_map"):
+        outline_continuity(points, np.eye(3), POSE_T, wall, K, tol_mm=10.0, normal_map=np.zeros((120, 160)))
+
+
 def test_ring_pixels_without_depth_are_ignored_and_no_ring_is_no_evidence() -> None:
     points = _square_patch()
     scene = np.full((120, 160), 1200.0, np.float32)
@@ -94,3 +119,19 @@ def test_true_poses_on_rendered_frames_keep_a_low_continuity(rendered_frames, lm
     ]
     assert len(shares) >= 5
     assert np.median(shares) < 0.3 and max(shares) < 0.7, shares
+    # With the depth normals the contacts with the table no longer count.
+    smooth = [
+        outline_continuity(
+            models[i["obj_id"]].vertices.astype(np.float64),
+            i["R"],
+            i["t"],
+            frame.depth.astype(np.float64),
+            frame.K,
+            tol_mm=10.0,
+            normal_map=depth_normals(frame.depth, frame.K),
+        )
+        for frame in rendered_frames
+        for i in frame.instances
+        if i["obj_id"] in models and i["visib_fract"] >= 0.5
+    ]
+    assert np.median(smooth) < np.median(shares) and all(a <= b + 1e-9 for a, b in zip(smooth, shares)), (smooth, shares)

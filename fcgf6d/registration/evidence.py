@@ -267,7 +267,9 @@ def pose_evidence(
             )
             colour, normal = looks.colour_agreement, looks.normal_agreement
         if outline:
-            outline_share = outline_continuity(points_mm, R, t, depth_mm, K, tol_mm, _splat_size(spacing, K, float(np.median(z))))
+            splat = _splat_size(spacing, K, float(np.median(z)))
+            normal_map = observation.normal_map if observation is not None else None
+            outline_share = outline_continuity(points_mm, R, t, depth_mm, K, tol_mm, splat, normal_map)
     return PoseEvidence(
         inlier_count=registration.inlier_count,
         inlier_ratio=registration.inlier_ratio,

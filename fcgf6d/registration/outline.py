@@ -6,8 +6,12 @@ fit cannot fake is the edge. Around a real object the measured depth just outsid
 jumps: away, to the background, or nearer, to an occluder. Around a patch cut out of a larger
 surface it carries on at the model's depth. ``outline_continuity`` is the share of a thin ring
 just outside the projected outline whose measured depth continues the model's depth there (within
-the inlier distance). A right pose keeps it low (only where the object touches its support, the
-table, is the ring continuous); a fit on clutter drives it towards 1.
+the inlier distance). A right pose keeps it low; a fit on clutter drives it towards 1.
+
+Where an object stands on its support the depth is continuous too, but the surface bends: the
+table's normal is not the object's side's. With the frame's depth normals (`depth_normals`), a
+ring pixel continues the outline only when its measured normal also lies within ``SMOOTH_DEG`` of
+the measured normal a few mm inside the outline, so a contact, a crease, does not count.
 """
 
 from __future__ import annotations
@@ -15,13 +19,16 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["RING_INNER_MM", "RING_OUTER_MM", "outline_continuity"]
+__all__ = ["NO_EVIDENCE", "RING_INNER_MM", "RING_OUTER_MM", "SMOOTH_DEG", "outline_continuity"]
 
 # The ring starts a little outside the outline (a right pose is a few mm off, and pixels on the
 # edge mix both depths) and is a few mm wide: measured on the object's scale, not in pixels.
 RING_INNER_MM = 3.0
 RING_OUTER_MM = 9.0
 NO_EVIDENCE = 0.5  # no ring pixel with a measured depth: neither for nor against the pose
+# A surface that carries on smoothly turns by less than this over the ring's few mm; a table under
+# an object's side meets it at 45-90 degrees.
+SMOOTH_DEG = 30.0
 
 
 def outline_continuity(
@@ -32,6 +39,7 @@ def outline_continuity(
     K: np.ndarray,
     tol_mm: float,
     splat_px: int = 3,
+    normal_map: np.ndarray | None = None,
 ) -> float:
     """Share in [0, 1] of the ring around the posed model's outline whose depth continues it.
 
@@ -43,6 +51,8 @@ def outline_continuity(
         tol_mm: depth difference within which the measured surface counts as continuing the
             model's, mm (the inlier distance).
         splat_px: odd pixel width that closes the gaps between projected model points.
+        normal_map: (H, W, 3) the depth map's unit normals (`depth_normals`, 0 where unknown), or
+            None for the depth test alone.
 
     Returns:
         continuous / measured ring pixels; ``NO_EVIDENCE`` when the ring has no measured pixel
@@ -59,6 +69,8 @@ def outline_continuity(
         raise ValueError(f"K must be (3, 3), got {K.shape}")
     if tol_mm <= 0:
         raise ValueError(f"tol_mm must be positive, got {tol_mm}")
+    if normal_map is not None and np.shape(normal_map) != (*depth.shape, 3):
+        raise ValueError(f"normal_map must be {(*depth.shape, 3)} like depth_mm, got {np.shape(normal_map)}")
     cam = points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
     cam = cam[cam[:, 2] > 1e-6]
     if len(cam) == 0:
@@ -91,4 +103,21 @@ def outline_continuity(
     if not ring.any():
         return NO_EVIDENCE
     model_z = zbuf[silhouette][np.asarray(label, np.int64)[ring] - 1]
-    return float((np.abs(measured[ring] - model_z) <= tol_mm).mean())
+    continues = np.abs(measured[ring] - model_z) <= tol_mm
+    if normal_map is not None:
+        continues &= _smooth_across(silhouette, ring, np.asarray(normal_map[r0:r1, c0:c1], np.float32), inner)
+    return float(continues.mean())
+
+
+def _smooth_across(silhouette: np.ndarray, ring: np.ndarray, normals: np.ndarray, inner_px: int) -> np.ndarray:
+    """(ring.sum(),) bool: each ring pixel's measured normal within SMOOTH_DEG of the measured
+    normal at the nearest pixel `inner_px` or more inside the outline (edge pixels' normals mix
+    both surfaces); False where either normal is unknown."""
+    depth_inside = cv2.distanceTransform(silhouette.astype(np.uint8), cv2.DIST_L2, 5)
+    band = depth_inside > inner_px
+    if not band.any():
+        band = silhouette
+    _, label = cv2.distanceTransformWithLabels((~band).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    outside_n = normals[ring]
+    inside_n = normals[band][np.asarray(label, np.int64)[ring] - 1]
+    return np.abs((outside_n * inside_n).sum(1)) >= np.cos(np.deg2rad(SMOOTH_DEG))
