@@ -1,8 +1,8 @@
 """Benchmark: throughput and latency of the HTTP service under N concurrent clients.
 
 Starts `python -m service` on a free local port (or targets --url, which must be on 127.0.0.1),
-then for each concurrency level runs N client threads sending POST /estimate in a loop for T
-seconds. Reports requests/s, p50/p95/p99 latency, errors by status and the peak RSS of the
+then for each concurrency level runs N clients (threads, spread over --client-processes processes)
+sending POST /estimate in a loop for T seconds. Reports requests/s, p50/p95/p99 latency, errors by status and the peak RSS of the
 server process (sampled every 50 ms; needs the process: started here, or --pid).
 
     python bench/load.py --concurrency 1,4,8 --seconds 10                # starts a server
@@ -21,6 +21,7 @@ import sys
 import tempfile
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -86,11 +87,11 @@ class RssSampler(threading.Thread):
         return self.peak
 
 
-def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_after: bool = False) -> dict:
-    """`clients` threads posting for `seconds`; latencies (s) of 200s and a count per status.
-    With `honour_retry_after` a client waits the Retry-After of a 503 (capped by the level's
-    end) before its next request, as `PoseClient(retries=..)` does."""
-    deadline = time.perf_counter() + seconds
+def _clients(
+    url: str, parts: dict, clients: int, deadline: float, honour_retry_after: bool
+) -> tuple[list[float], list[float], dict[str, int]]:
+    """`clients` threads posting until `deadline` (time.monotonic, system-wide): the latencies (s)
+    of 200s and of 503s, and a count per status."""
     latencies: list[float] = []
     rejected: list[float] = []  # latencies of 503 answers: shedding load must be fast
     statuses: dict[str, int] = {}
@@ -98,7 +99,7 @@ def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_
 
     def client() -> None:
         with httpx.Client(base_url=url, timeout=120) as http:
-            while time.perf_counter() < deadline:
+            while time.monotonic() < deadline:
                 start = time.perf_counter()
                 retry_after = 0.0
                 try:
@@ -115,15 +116,37 @@ def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_
                     elif status == "503":
                         rejected.append(elapsed)
                 if honour_retry_after and retry_after > 0:
-                    time.sleep(max(0.0, min(retry_after, deadline - time.perf_counter())))
+                    time.sleep(max(0.0, min(retry_after, deadline - time.monotonic())))
 
-    start = time.perf_counter()
     threads = [threading.Thread(target=client) for _ in range(clients)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    wall = time.perf_counter() - start
+    return latencies, rejected, statuses
+
+
+def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_after: bool = False, processes: int = 1) -> dict:
+    """`clients` clients posting for `seconds`; latencies of 200s and 503s and a count per status.
+    With `honour_retry_after` a client waits the Retry-After of a 503 (capped by the level's end)
+    before its next request, as `PoseClient(retries=..)` does. With `processes` > 1 the clients
+    are spread over that many processes: in one process 24 client threads share one GIL, and a
+    client's own wait for it counts in the latency it measures."""
+    start = time.monotonic()
+    deadline = start + seconds
+    if processes <= 1:
+        latencies, rejected, statuses = _clients(url, parts, clients, deadline, honour_retry_after)
+    else:
+        shares = [clients // processes + (i < clients % processes) for i in range(processes)]
+        shares = [n for n in shares if n]
+        latencies, rejected, statuses = [], [], {}
+        with ProcessPoolExecutor(len(shares)) as pool:
+            for lat, rej, st in pool.map(_clients, *zip(*[(url, parts, n, deadline, honour_retry_after) for n in shares])):
+                latencies += lat
+                rejected += rej
+                for k, v in st.items():
+                    statuses[k] = statuses.get(k, 0) + v
+    wall = time.monotonic() - start
     lat = sorted(latencies)
 
     def pct(q: float) -> float:
@@ -188,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--objects", type=int, default=0, help="ask for the first N objects of the catalogue (0 = every object)")
     parser.add_argument("--size", default="640x480")
     parser.add_argument("--honour-retry-after", action="store_true", help="clients wait a 503's Retry-After before retrying")
+    parser.add_argument("--client-processes", type=int, default=1, help="spread the clients over this many processes")
     parser.add_argument("--json", type=Path)
     args, server_args = parser.parse_known_args(argv)  # the rest goes to `python -m service`
     if not 0 < args.seconds <= 600:
@@ -211,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         for clients in (int(v) for v in args.concurrency.split(",")):
             sampler = RssSampler(pid)
             sampler.start()
-            row = run_level(url, parts, clients, args.seconds, args.honour_retry_after)
+            row = run_level(url, parts, clients, args.seconds, args.honour_retry_after, args.client_processes)
             row["peak_rss_mb"] = sampler.stop() / 2**20 if pid else float("nan")
             statuses = row.pop("statuses")
             rows.append(row)
@@ -223,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
                 "objects": args.objects or len(objects),
                 "size": args.size,
                 "honour_retry_after": args.honour_retry_after,
+                "client_processes": args.client_processes,
             }
             for metric in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "p50_503_ms", "p99_503_ms", "max_503_ms", "peak_rss_mb"):
                 if math.isfinite(row[metric]):  # no peak RSS for a --url server without --pid

@@ -246,8 +246,23 @@ def test_accuracy_bench_refuses_a_bad_estimator_setting(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_load_bench_against_a_server_it_starts(tmp_path: Path) -> None:
-    records = _run_bench("load.py", "--concurrency", "1", "--seconds", "2", "--objects", "1", "--size", "320x240", out=tmp_path / "d.json")
+    records = _run_bench(
+        "load.py",
+        "--concurrency",
+        "1,2",
+        "--client-processes",
+        "2",
+        "--seconds",
+        "2",
+        "--objects",
+        "1",
+        "--size",
+        "320x240",
+        out=tmp_path / "d.json",
+    )
     values = {r["metric"]: r["value"] for r in records}
     assert values["errors"] == 0 and values["rps"] > 0 and values["p99_ms"] >= values["p50_ms"] > 0
     assert values["peak_rss_mb"] > 100  # the server's model and torch, sampled by pid
     assert records[0]["params"]["clients"] == 1 and records[0]["params"]["model"].startswith("lmo@")
+    # Two clients in two processes: both levels measured, each request counted once.
+    assert {r["params"]["clients"] for r in records} == {1, 2} and {r["params"]["client_processes"] for r in records} == {2}
