@@ -37,7 +37,7 @@ import torch
 from fcgf6d.bundle import ModelBundle, load_bundle_from_store
 from fcgf6d.estimator import Detection, Frame, PoseEstimator
 from fcgf6d.metrics import add_or_adds
-from fcgf6d.registration import FEATURE_NAMES, ConfidenceModel, roc_auc
+from fcgf6d.registration import EVIDENCE_REVISION, FEATURE_NAMES, ConfidenceModel, roc_auc
 from model_store import ModelStore, default_root
 
 __all__ = ["SAMPLE_KINDS", "Sample", "calibrate", "collect_samples", "main", "real_negative_report", "score_samples"]
@@ -118,8 +118,8 @@ def cached_samples(estimator: PoseEstimator, split: str | Path, seed: int, max_f
     if cache is None:
         return collect_samples(estimator, split, seed, max_frames)
     bundle = estimator.bundle
-    # The feature count in the name: samples collected before a feature was added are not reused.
-    name = f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}-f{len(FEATURE_NAMES)}.json"
+    # The evidence revision in the name: samples collected before a feature changed are not reused.
+    name = f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}-e{EVIDENCE_REVISION}.json"
     path = cache / name
     if path.is_file():
         return [Sample(tuple(s["features"]), bool(s["right"]), s["kind"]) for s in json.loads(path.read_text())]

@@ -12,6 +12,7 @@ from .config import Registration, RegistrationConfig, failed_registration
 from .confidence import ConfidenceModel, roc_auc
 from .appearance import depth_normals
 from .evidence import (
+    EVIDENCE_REVISION,
     FEATURE_NAMES,
     FEATURE_SIGNS,
     GEOMETRIC_FEATURE_NAMES,
@@ -28,6 +29,7 @@ from .kabsch import kabsch
 from .register import refit_batch, register, register_hypotheses
 
 __all__ = [
+    "EVIDENCE_REVISION",
     "FEATURE_NAMES",
     "FEATURE_SIGNS",
     "GEOMETRIC_FEATURE_NAMES",

@@ -35,6 +35,7 @@ from .icp import facing_camera
 from .outline import NO_EVIDENCE, outline_continuity
 
 __all__ = [
+    "EVIDENCE_REVISION",
     "FEATURE_NAMES",
     "FEATURE_SIGNS",
     "GEOMETRIC_FEATURE_NAMES",
@@ -58,6 +59,9 @@ FEATURE_NAMES: tuple[str, ...] = (
     "normal_agreement",
     "outline_continuity",
 )
+# Bumped whenever a feature is added or its definition changes (2: outline_continuity with the
+# depth normals): calibration caches of samples are keyed by it, so none outlives its features.
+EVIDENCE_REVISION = 2
 # The direction in which each feature speaks for a pose (the table above): +1 high, -1 low. A
 # calibrated weight of the other sign is an artefact of correlated features, and it extrapolates
 # badly (a negative weight on log_visible_points made a pose seen through 9 points confident on a
