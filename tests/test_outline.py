@@ -45,24 +45,27 @@ def test_an_object_in_front_of_the_background_does_not() -> None:
     assert outline_continuity(points, np.eye(3), POSE_T, scene, K, tol_mm=10.0) == pytest.approx(0.0)
 
 
-def test_a_support_under_the_object_continues_only_its_lower_edge() -> None:
-    points = _square_patch()
+def _on_a_support(points: np.ndarray) -> tuple[np.ndarray, int]:
+    """(120, 160) depth of the patch before a far background, standing on a support at its own
+    depth below it, and the patch's bottom pixel row."""
     scene = np.full((120, 160), 1200.0, np.float32)
     mask = _patch_mask(points)
     scene[mask] = 800.0
-    bottom = np.flatnonzero(mask.any(1)).max()
-    scene[bottom + 1 :, :] = 800.0  # a support at the object's depth below it
+    bottom = int(np.flatnonzero(mask.any(1)).max())
+    scene[bottom + 1 :, :] = 800.0
+    return scene, bottom
+
+
+def test_a_support_under_the_object_continues_only_its_lower_edge() -> None:
+    points = _square_patch()
+    scene, _ = _on_a_support(points)
     share = outline_continuity(points, np.eye(3), POSE_T, scene, K, tol_mm=10.0)
     assert 0.1 < share < 0.5
 
 
 def test_a_support_meeting_the_object_at_an_angle_is_a_crease_not_a_continuation() -> None:
     points = _square_patch()
-    scene = np.full((120, 160), 1200.0, np.float32)
-    mask = _patch_mask(points)
-    scene[mask] = 800.0
-    bottom = np.flatnonzero(mask.any(1)).max()
-    scene[bottom + 1 :, :] = 800.0  # continuous in depth below the object
+    scene, bottom = _on_a_support(points)  # continuous in depth below the object
     normals = np.zeros((120, 160, 3), np.float32)
     normals[...] = (0.0, 0.0, -1.0)
     tilted = np.deg2rad(60.0)

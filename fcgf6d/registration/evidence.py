@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 from .appearance import appearance_agreement
 from .config import Registration
 from .icp import facing_camera
-from .outline import NO_EVIDENCE, outline_continuity
+from .outline import NO_EVIDENCE, checked_pose_inputs, outline_continuity
 
 __all__ = [
     "EVIDENCE_REVISION",
@@ -155,17 +155,7 @@ def _visible_projection(
     """The visible model points (see `visible_surface_agreement`, whose arguments these are):
     their indices (V,) into `points_mm`, pixel rows and cols (V,), model depths z (V,) and
     measured depths (V,), mm; None when none is visible."""
-    points = np.asarray(points_mm, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points_mm must be (N, 3), got {points.shape}")
-    depth = np.asarray(depth_mm)
-    if depth.ndim != 2:
-        raise ValueError(f"depth_mm must be (H, W), got {depth.shape}")
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must be (3, 3), got {K.shape}")
-    if tol_mm <= 0:
-        raise ValueError(f"tol_mm must be positive, got {tol_mm}")
+    points, depth, K = checked_pose_inputs(points_mm, depth_mm, K, tol_mm)
     R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3)
     cam = points @ R.T + t
     keep = cam[:, 2] > 1e-6

@@ -19,7 +19,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["NO_EVIDENCE", "RING_INNER_MM", "RING_OUTER_MM", "SMOOTH_DEG", "outline_continuity"]
+__all__ = ["NO_EVIDENCE", "RING_INNER_MM", "RING_OUTER_MM", "SMOOTH_DEG", "checked_pose_inputs", "outline_continuity"]
 
 # The ring starts a little outside the outline (a right pose is a few mm off, and pixels on the
 # edge mix both depths) and is a few mm wide: measured on the object's scale, not in pixels.
@@ -29,6 +29,25 @@ NO_EVIDENCE = 0.5  # no ring pixel with a measured depth: neither for nor agains
 # A surface that carries on smoothly turns by less than this over the ring's few mm; a table under
 # an object's side meets it at 45-90 degrees.
 SMOOTH_DEG = 30.0
+
+
+def checked_pose_inputs(
+    points_mm: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, tol_mm: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The arguments every check of a posed model against a depth map takes, checked: points
+    (N, 3) float64 mm, depth (H, W) as given, K (3, 3) float64; ValueError naming a bad one."""
+    points = np.asarray(points_mm, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points_mm must be (N, 3), got {points.shape}")
+    depth = np.asarray(depth_mm)
+    if depth.ndim != 2:
+        raise ValueError(f"depth_mm must be (H, W), got {depth.shape}")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be (3, 3), got {K.shape}")
+    if tol_mm <= 0:
+        raise ValueError(f"tol_mm must be positive, got {tol_mm}")
+    return points, depth, K
 
 
 def outline_continuity(
@@ -58,17 +77,7 @@ def outline_continuity(
         continuous / measured ring pixels; ``NO_EVIDENCE`` when the ring has no measured pixel
         (the model outside the image or in a depth hole).
     """
-    points = np.asarray(points_mm, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points_mm must be (N, 3), got {points.shape}")
-    depth = np.asarray(depth_mm)
-    if depth.ndim != 2:
-        raise ValueError(f"depth_mm must be (H, W), got {depth.shape}")
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must be (3, 3), got {K.shape}")
-    if tol_mm <= 0:
-        raise ValueError(f"tol_mm must be positive, got {tol_mm}")
+    points, depth, K = checked_pose_inputs(points_mm, depth_mm, K, tol_mm)
     if normal_map is not None and np.shape(normal_map) != (*depth.shape, 3):
         raise ValueError(f"normal_map must be {(*depth.shape, 3)} like depth_mm, got {np.shape(normal_map)}")
     cam = points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
