@@ -212,6 +212,10 @@ def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path:
 
 @pytest.mark.slow
 def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: Path, tmp_path: Path) -> None:
+    from fcgf6d.registration import ConfidenceModel
+
+    section = tmp_path / "confidence.json"  # a calibration tried unpublished (--confidence)
+    section.write_text(json.dumps({"model": ConfidenceModel.default().model_dump(mode="json"), "threshold": 0.5}))
     records = _run_bench(
         "accuracy.py",
         "--split",
@@ -224,12 +228,15 @@ def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: P
         "1",
         "--threads",
         "1",
+        "--confidence",
+        str(section),
         out=tmp_path / "a.json",
     )
     add = _by_metric(records, "ADD(S)-0.1d")
     assert {r["params"]["method"] for r in add} == {"fcgf6d", "fpfh_ransac_icp"}
     assert all(0.0 <= r["value"] <= 1.0 for r in add)
     assert all(r["params"]["model"].startswith("lmo@") for r in records)
+    assert {r["params"].get("confidence") for r in add if r["params"]["method"] == "fcgf6d"} == {str(section)}
 
 
 @pytest.mark.slow

@@ -77,6 +77,17 @@ def test_the_fit_is_reproducible_and_reports_each_kind(production, one_frame_spl
     assert sorted(first["calibration"]["left_out"] + list(model.feature_names)) == sorted(FEATURE_NAMES)
 
 
+def test_a_bundle_with_another_confidence_shares_its_networks(production) -> None:
+    bundle = production.bundle
+    section = {"model": ConfidenceModel.default().model_dump(mode="json"), "threshold": 0.5}
+    other = bundle.with_confidence(section)
+    assert other.scene_net is bundle.scene_net and other.objects is bundle.objects
+    assert other.manifest["confidence"] == section and bundle.manifest["confidence"] != section
+    assert PoseEstimator(other).confidence_model == ConfidenceModel.default()
+    with pytest.raises(ValueError, match="confidence section"):
+        bundle.with_confidence({"weights": [1.0]})
+
+
 def test_score_samples_counts_confident_wrong_answers() -> None:
     from training.calibrate import Sample
 
