@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 from .appearance import appearance_agreement
 from .config import Registration
 from .icp import facing_camera
-from .outline import NO_EVIDENCE, checked_pose_inputs, outline_continuity
+from .outline import NO_EVIDENCE, checked_pose_inputs, outline_continuity, pixels_of
 
 __all__ = [
     "EVIDENCE_REVISION",
@@ -169,8 +169,7 @@ def _visible_projection(
     if len(cam) == 0:
         return None
     z = cam[:, 2]
-    col = np.rint(K[0, 0] * cam[:, 0] / z + K[0, 1] * cam[:, 1] / z + K[0, 2]).astype(np.int64)
-    row = np.rint(K[1, 1] * cam[:, 1] / z + K[1, 2]).astype(np.int64)
+    row, col = pixels_of(cam, K)
     h, w = depth.shape
     inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
     index, col, row, z = index[inside], col[inside], row[inside], z[inside]

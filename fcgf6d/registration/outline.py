@@ -19,7 +19,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["NO_EVIDENCE", "RING_INNER_MM", "RING_OUTER_MM", "SMOOTH_DEG", "checked_pose_inputs", "outline_continuity"]
+__all__ = ["NO_EVIDENCE", "RING_INNER_MM", "RING_OUTER_MM", "SMOOTH_DEG", "checked_pose_inputs", "outline_continuity", "pixels_of"]
 
 # The ring starts a little outside the outline (a right pose is a few mm off, and pixels on the
 # edge mix both depths) and is a few mm wide: measured on the object's scale, not in pixels.
@@ -48,6 +48,14 @@ def checked_pose_inputs(
     if tol_mm <= 0:
         raise ValueError(f"tol_mm must be positive, got {tol_mm}")
     return points, depth, K
+
+
+def pixels_of(cam_mm: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest pixel rows and cols (N,) int64 of camera-frame points cam_mm (N, 3), z > 0."""
+    z = cam_mm[:, 2]
+    col = np.rint(K[0, 0] * cam_mm[:, 0] / z + K[0, 1] * cam_mm[:, 1] / z + K[0, 2]).astype(np.int64)
+    row = np.rint(K[1, 1] * cam_mm[:, 1] / z + K[1, 2]).astype(np.int64)
+    return row, col
 
 
 def outline_continuity(
@@ -85,8 +93,7 @@ def outline_continuity(
     if len(cam) == 0:
         return NO_EVIDENCE
     z = cam[:, 2]
-    col = np.rint(K[0, 0] * cam[:, 0] / z + K[0, 1] * cam[:, 1] / z + K[0, 2]).astype(np.int64)
-    row = np.rint(K[1, 1] * cam[:, 1] / z + K[1, 2]).astype(np.int64)
+    row, col = pixels_of(cam, K)
     px_per_mm = max(K[0, 0], K[1, 1]) / float(np.median(z))
     inner = max(1, int(np.ceil(RING_INNER_MM * px_per_mm)))
     outer = max(inner + 1, int(np.ceil(RING_OUTER_MM * px_per_mm)))
