@@ -265,37 +265,36 @@ def model_store_root(tmp_path_factory, publish_tiny_model) -> Path:
 
 
 def _render(catalogue, count: int, seed: int) -> list[RenderedFrame]:
-    import cv2
-
     from training.synth.config import CameraConfig, SynthConfig, ViewConfig
     from training.synth.writer import render_scene
 
     cfg = SynthConfig(camera=CameraConfig().scaled(*FRAME_SIZE), view=ViewConfig(shadows=False), frames_per_scene=1)
-    frames = []
-    for scene_id in range(count):
-        (frame,) = render_scene(catalogue, cfg, seed, scene_id, nthreads=1)
-        instances = [
-            {
-                "obj_id": int(i.obj_id),
-                "R": np.asarray(i.R_m2c),
-                "t": np.asarray(i.t_m2c),
-                "visib_fract": float(i.visib_fract),
-                "bbox_visib": list(i.bbox_visib),
-                "mask_visib": np.asarray(i.mask_visib, bool),
-            }
-            for i in frame.instances
-        ]
-        frames.append(
-            RenderedFrame(
-                rgb=frame.rgb,
-                depth=frame.depth_mm,
-                K=np.asarray(frame.K, np.float64),
-                rgb_png=cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes(),
-                depth_png=cv2.imencode(".png", frame.depth_mm)[1].tobytes(),
-                instances=instances,
-            )
-        )
-    return frames
+    return [rendered_frame(*render_scene(catalogue, cfg, seed, scene_id, nthreads=1)) for scene_id in range(count)]
+
+
+def rendered_frame(frame: Any) -> RenderedFrame:
+    """A `RenderedFrame` (PNG bytes, instances as dicts) of one frame from `render_scene`."""
+    import cv2
+
+    instances = [
+        {
+            "obj_id": int(i.obj_id),
+            "R": np.asarray(i.R_m2c),
+            "t": np.asarray(i.t_m2c),
+            "visib_fract": float(i.visib_fract),
+            "bbox_visib": list(i.bbox_visib),
+            "mask_visib": np.asarray(i.mask_visib, bool),
+        }
+        for i in frame.instances
+    ]
+    return RenderedFrame(
+        rgb=frame.rgb,
+        depth=frame.depth_mm,
+        K=np.asarray(frame.K, np.float64),
+        rgb_png=cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes(),
+        depth_png=cv2.imencode(".png", frame.depth_mm)[1].tobytes(),
+        instances=instances,
+    )
 
 
 @pytest.fixture(scope="session")

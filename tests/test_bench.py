@@ -141,40 +141,9 @@ def test_synth_bench_counts_frames(tmp_path: Path) -> None:
     assert all(r["params"]["frames"] == 2 and r["value"] > 0 for r in fps)
 
 
-@pytest.mark.slow
-def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
-    records = _run_bench(
-        "latency.py",
-        "--models-dir",
-        str(LMO_MODELS),
-        "--objects",
-        "1",
-        "--scene-points",
-        "2000",
-        "--frames",
-        "1",
-        "--repeats",
-        "1",
-        "--size",
-        "320x240",
-        "--devices",
-        "cpu",
-        "--threads",
-        "1",
-        "--prior",
-        "gt",
-        out=tmp_path / "l.json",
-    )
-    p50 = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
-    assert {"decode_ms_p50", "preprocess_ms_p50", "network_ms_p50", "total_ms_p50"} <= set(p50), sorted(p50)
-    assert p50["total_ms_p50"] >= p50["network_ms_p50"] > 0
-
-
-@pytest.mark.slow
-def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path: Path) -> None:
-    """`--estimator` lays settings over the checkpoint's: production re-centres its crops, and
-    with `recentre` off no time goes to it; the records say which settings ran."""
-    args = [
+def _tiny_latency_args() -> list[str]:
+    """bench/latency.py on one boxed object, one small frame, one run, 1 CPU thread."""
+    return [
         "--models-dir",
         str(LMO_MODELS),
         "--objects",
@@ -194,6 +163,21 @@ def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path:
         "--prior",
         "gt",
     ]
+
+
+@pytest.mark.slow
+def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
+    records = _run_bench("latency.py", *_tiny_latency_args(), out=tmp_path / "l.json")
+    p50 = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
+    assert {"decode_ms_p50", "preprocess_ms_p50", "network_ms_p50", "total_ms_p50"} <= set(p50), sorted(p50)
+    assert p50["total_ms_p50"] >= p50["network_ms_p50"] > 0
+
+
+@pytest.mark.slow
+def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path: Path) -> None:
+    """`--estimator` lays settings over the checkpoint's: production re-centres its crops, and
+    with `recentre` off no time goes to it; the records say which settings ran."""
+    args = _tiny_latency_args()
     p50 = {}
     for on in (True, False):
         records = _run_bench("latency.py", *args, "--estimator", f'{{"recentre": {str(on).lower()}}}', out=tmp_path / f"{on}.json")

@@ -1,4 +1,4 @@
-"""Requests without detections on the bundled model: proposals, then crop searches (fcgf6d.detection_free).
+"""Requests without detections on the bundled model: proposals, then crop searches (fcgf6d.proposals, fcgf6d.search_policy).
 
 Frames are fresh renders (seeds no split uses) at the LM-O camera's full size, sent through the
 real HTTP service on the bundled store.
@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import json
 
-import cv2
 import httpx
 import numpy as np
 import pytest
 
-from conftest import RenderedFrame, compare_poses_to_ground_truth
+from conftest import RenderedFrame, compare_poses_to_ground_truth, rendered_frame
 from model_store import ModelStore, default_root
 from paths import LMO_MODELS
 
@@ -28,25 +27,7 @@ def _render(seed: int, objects: tuple[int, int], second_instance: float) -> Rend
     catalogue = load_catalogue(LMO_MODELS, names=LMO_NAMES)
     cfg = SynthConfig(layout=LayoutConfig(objects_per_scene=objects, second_instance_prob=second_instance), frames_per_scene=1)
     (frame,) = render_scene(catalogue, cfg, seed, 0, nthreads=1)
-    instances = [
-        {
-            "obj_id": int(i.obj_id),
-            "R": np.asarray(i.R_m2c),
-            "t": np.asarray(i.t_m2c),
-            "visib_fract": float(i.visib_fract),
-            "bbox_visib": list(i.bbox_visib),
-            "mask_visib": np.asarray(i.mask_visib, bool),
-        }
-        for i in frame.instances
-    ]
-    return RenderedFrame(
-        rgb=frame.rgb,
-        depth=frame.depth_mm,
-        K=np.asarray(frame.K, np.float64),
-        rgb_png=cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes(),
-        depth_png=cv2.imencode(".png", frame.depth_mm)[1].tobytes(),
-        instances=instances,
-    )
+    return rendered_frame(frame)
 
 
 @pytest.fixture(scope="module")

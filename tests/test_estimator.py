@@ -210,6 +210,12 @@ def test_unknown_object_and_bad_arguments_raise(scene) -> None:
         estimator.solve(prepared, feats[:10])
 
 
+def _box_of_most_visible(frame, obj_id: int) -> Detection:
+    """The visible box of the frame's most visible instance of `obj_id`."""
+    target = max((i for i in frame.instances if i.obj_id == obj_id), key=lambda i: i.visib_fract)
+    return Detection(obj_id, tuple(float(v) for v in target.bbox_visib))
+
+
 def _crop_bundle(bundle: ModelBundle, resolution: str) -> ModelBundle:
     import dataclasses
 
@@ -224,8 +230,7 @@ def test_detection_crops_are_voxelised_from_the_full_resolution_cloud(scene) -> 
 
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
-    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
-    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    det = _box_of_most_visible(frame, twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     full = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000))
     sampled = PoseEstimator(_crop_bundle(bundle, "sampled"), EstimatorConfig(ransac_iterations=3000))
@@ -261,8 +266,7 @@ def test_a_frame_whose_objects_all_have_crops_sends_only_the_crops_through_the_n
     only them, and `solve` refuses an object it was not prepared for."""
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
-    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
-    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    det = _box_of_most_visible(frame, twice)
     other = next(i for i in sorted(bundle.objects) if i != twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     # Without proposals (the whole-scene sample is the search region of unboxed objects).
@@ -295,8 +299,7 @@ def test_objects_without_a_box_are_searched_around_their_proposals(scene) -> Non
     whole-scene sample; the boxed object keeps its box crop, and the solve answers both."""
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
-    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
-    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    det = _box_of_most_visible(frame, twice)
     other = next(i.obj_id for i in sorted(frame.instances, key=lambda i: -i.visib_fract) if i.obj_id != twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     estimator = _OracleCrops(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000), oracle)
@@ -331,8 +334,7 @@ def test_a_doubtful_crop_falls_back_to_crops_at_other_centres(scene) -> None:
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(6))
     bundle = _crop_bundle(bundle, "full")
-    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
-    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    det = _box_of_most_visible(frame, twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     diameter = bundle.objects[twice].diameter_mm
     answers = {}
@@ -381,8 +383,7 @@ def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
     next proposal) go through the scene network together, in one batched pass per round."""
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(8))
-    target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
-    det = Detection(twice, tuple(float(v) for v in target.bbox_visib))
+    det = _box_of_most_visible(frame, twice)
     other = next(i.obj_id for i in sorted(frame.instances, key=lambda i: -i.visib_fract) if i.obj_id != twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     # Never settled (no confidence reaches 1): the unboxed object asks for its second proposal.
