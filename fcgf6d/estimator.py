@@ -64,11 +64,18 @@ class PoseEstimator:
         # Second and later instances must pass the calibrated decision threshold, so that the
         # greedy search stops at clutter instead of returning max_instances poses every time.
         self.instance_threshold = float(calibrated["threshold"]) if calibrated else 0.5
+        # A section may keep the confidence its poses were calibrated under ("ranking", written by
+        # training.calibrate): that one chooses among candidates, so the search is the one the
+        # calibration saw, and the fitted model only reports.
+        ranking = (calibrated or {}).get("ranking")
+        self.ranking_model = ConfidenceModel.model_validate(ranking["model"]) if ranking else self.confidence_model
+        self.ranking_threshold = float(ranking["threshold"]) if ranking else self.instance_threshold
         # Each object's colour, as the proposals compare it with a frame's (computed once).
         self.chroma = {
             obj_id: chroma_histogram(entry.colors.cpu().numpy(), self.cfg.proposal.chroma_bins) for obj_id, entry in bundle.objects.items()
         }
-        self.policy = SearchPolicy(bundle, self.cfg, self.confidence_model, self._cloud_features, self.instance_threshold)
+        reported = (self.confidence_model, self.instance_threshold) if ranking else None
+        self.policy = SearchPolicy(bundle, self.cfg, self.ranking_model, self._cloud_features, self.ranking_threshold, reported)
         self.proposal_counts = {
             obj_id: self.cfg.proposals_per_neutral_object if is_neutral(entry.colors.cpu().numpy()) else self.cfg.proposals_per_object
             for obj_id, entry in bundle.objects.items()

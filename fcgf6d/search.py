@@ -36,7 +36,9 @@ CloudFeatures = Callable[[Sequence[SceneCrop]], list[torch.Tensor]]
 
 class ObjectSearch:
     """Searches for one object: its model arrays, the RANSAC settings and the stage timings (ms)
-    it adds to are shared by every search of a request (instances, regions, extra crops)."""
+    it adds to are shared by every search of a request (instances, regions, extra crops).
+    `confidence_model` ranks its candidates; `outline` says whether their evidence includes
+    ``outline_continuity`` (some confidence of the request scores it, or everything is collected)."""
 
     def __init__(
         self,
@@ -47,6 +49,7 @@ class ObjectSearch:
         cloud_features: CloudFeatures,
         refine: bool,
         timings: dict[str, float],
+        outline: bool,
     ) -> None:
         self.bundle, self.cfg, self.confidence_model, self.entry = bundle, cfg, confidence_model, entry
         self.cloud_features, self.refine, self.timings = cloud_features, refine, timings
@@ -54,8 +57,7 @@ class ObjectSearch:
         self.obj_normals = entry.normals.cpu().numpy().astype(np.float64)
         self.obj_colors = entry.colors.cpu().numpy().astype(np.float64)
         self.spacing_mm = point_spacing_mm(self.obj_points)  # once per object, not once per scored pose
-        # The outline check only where it is scored or collected (about 0.5 ms per scored pose).
-        self.outline = cfg.evidence_features == "all" or "outline_continuity" in confidence_model.feature_names
+        self.outline = outline  # the outline evidence (about 0.5 ms per scored pose) only where it is used
         lo, hi = self.obj_points.min(0), self.obj_points.max(0)
         self.box_centre_mm = 0.5 * (lo + hi)  # where training centred its crops, in model coordinates
         voxel = bundle.preprocess.voxel_mm

@@ -48,7 +48,7 @@ from fcgf6d.frames import (
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search import CloudFeatures, ObjectSearch, more_confident, pose_result
 
-__all__ = ["Region", "SearchPolicy", "accepts", "choose_instances"]
+__all__ = ["Region", "SearchPolicy", "accepts", "choose_instances", "rescored"]
 
 Box = tuple[float, float, float, float]
 
@@ -102,8 +102,13 @@ class SearchPolicy:
     """The search of a request's objects with one estimator's settings (see the module doc).
 
     Args:
-        instance_threshold: the checkpoint's calibrated decision threshold: a pose below it is
-            doubtful (falls back), and second and later instances must reach it.
+        confidence_model: the confidence that ranks candidates, stops the proposal search and
+            decides what is doubtful.
+        instance_threshold: its decision threshold: a pose below it is doubtful (falls back), and
+            second and later instances must reach it.
+        reported: (model, threshold) of the confidence reported to the caller, when it is not
+            `confidence_model` (a checkpoint whose section keeps a "ranking"): the chosen poses
+            are re-scored with it, and `min_confidence` and the instance rule apply to that score.
     """
 
     def __init__(
@@ -113,9 +118,12 @@ class SearchPolicy:
         confidence_model: ConfidenceModel,
         cloud_features: CloudFeatures,
         instance_threshold: float,
+        reported: tuple[ConfidenceModel, float] | None = None,
     ) -> None:
         self.bundle, self.cfg, self.confidence_model = bundle, cfg, confidence_model
-        self.cloud_features, self.instance_threshold = cloud_features, instance_threshold
+        self.cloud_features, self.instance_threshold, self.reported = cloud_features, instance_threshold, reported
+        models = (confidence_model, *(reported[:1] if reported else ()))
+        self.outline = cfg.evidence_features == "all" or any("outline_continuity" in m.feature_names for m in models)
 
     def solve(
         self,
@@ -129,12 +137,16 @@ class SearchPolicy:
     ) -> tuple[list[PoseResult], list[int], dict[str, float]]:
         """Poses of `objects` ((entry, its boxes or None) each) in one prepared frame: (poses by
         object then instance, ids without a pose, stage timings in ms summed over objects)."""
-        regions, timings = self.search(scene, scene_feats, objects, max_instances, min_confidence, refine, should_stop)
+        # The caller's floor is on the reported score; a separate ranking searches without one.
+        search_floor = min_confidence if self.reported is None else 0.0
+        regions, timings = self.search(scene, scene_feats, objects, max_instances, search_floor, refine, should_stop)
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry, _ in objects:
             candidates = [p for r in regions[entry.id] for p in (r.best, *r.extra)]
-            chosen = choose_instances(entry, candidates, max_instances, min_confidence, self.instance_threshold)
+            chosen = choose_instances(entry, candidates, max_instances, search_floor, self.instance_threshold)
+            if self.reported is not None:
+                chosen = rescored(chosen, *self.reported, min_confidence)
             poses.extend(chosen)
             if not chosen:
                 not_found.append(entry.id)
@@ -157,7 +169,7 @@ class SearchPolicy:
         plans: list[Plan] = []
         for entry, boxes in objects:
             request.searches[entry.id] = ObjectSearch(
-                self.bundle, self.cfg, self.confidence_model, entry, self.cloud_features, refine, timings
+                self.bundle, self.cfg, self.confidence_model, entry, self.cloud_features, refine, timings, self.outline
             )
             proposals = scene.proposals.get(entry.id) if scene.proposals is not None and boxes is None else None
             request.regions[entry.id] = self._first_regions(request, entry, boxes, scene_feats, proposals)
@@ -347,6 +359,17 @@ def choose_instances(
             continue
         chosen.append(dataclasses.replace(pose, instance=len(chosen)))
     return chosen
+
+
+def rescored(chosen: Sequence[PoseResult], model: ConfidenceModel, threshold: float, min_confidence: float) -> list[PoseResult]:
+    """The chosen instances (in the ranking's order) with `model`'s confidence on their evidence,
+    those that pass the acceptance rule (`accepts`) on it, renumbered."""
+    kept: list[PoseResult] = []
+    for pose in chosen:
+        confidence = float(model(pose.evidence))
+        if accepts(confidence, len(kept), min_confidence, threshold):
+            kept.append(dataclasses.replace(pose, instance=len(kept), confidence=confidence))
+    return kept
 
 
 def _points_near(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:

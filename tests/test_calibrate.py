@@ -97,3 +97,47 @@ def test_score_samples_counts_confident_wrong_answers() -> None:
     report = score_samples(model, samples)
     assert report["recall"] == 1.0 and report["false_positive_rate"] == 0.5 and report["roc_auc"] == 0.75
     assert report["per_kind"]["confused_box"]["confident_wrong"] == 1 and report["per_kind"]["no_box"]["confident_wrong"] == 0
+
+
+def test_a_kept_ranking_chooses_the_poses_and_the_fitted_model_reports_them(production, one_frame_split) -> None:
+    """A section with a "ranking": the search (and so every pose) is the ranking confidence's,
+    the reported confidence is the section's model on each pose's evidence, and the outline
+    evidence is computed because the reporting model scores it."""
+    reporter = ConfidenceModel(feature_names=("surface_agreement", "outline_continuity"), weights=(8.0, -6.0), bias=-3.0)
+    ranking = {"model": production.ranking_model.model_dump(mode="json"), "threshold": production.ranking_threshold}
+    split = PoseEstimator(
+        production.bundle.with_confidence({"model": reporter.model_dump(mode="json"), "threshold": 0.5, "ranking": ranking})
+    )
+    assert split.ranking_model == production.ranking_model and split.confidence_model == reporter
+    sample = BopSplit(one_frame_split)[0]
+    frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
+    plain = {p.object_id: p for p in production.estimate(frame).poses}
+    poses = split.estimate(frame).poses
+    assert [p.object_id for p in poses] == sorted(plain)
+    for pose in poses:
+        np.testing.assert_allclose(pose.R, plain[pose.object_id].R)
+        np.testing.assert_allclose(pose.t, plain[pose.object_id].t)
+        assert pose.confidence == pytest.approx(reporter(pose.evidence))
+    assert any(p.evidence[FEATURE_NAMES.index("outline_continuity")] != NO_EVIDENCE for p in poses)
+    # The caller's floor is on the reported score: the poses below it are not found.
+    floor = float(np.median([p.confidence for p in poses]))
+    result = split.estimate(frame, min_confidence=floor)
+    assert all(p.confidence >= floor for p in result.poses)
+    below = {p.object_id for p in poses if p.confidence < floor}
+    assert below and set(result.not_found) == below | (set(production.bundle.objects) - set(plain))
+
+
+def test_calibrate_keeps_the_ranking_its_samples_were_chosen_by(production, one_frame_split, tmp_path) -> None:
+    bundle = production.bundle
+    kept = calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path)
+    assert ConfidenceModel.model_validate(kept["ranking"]["model"]) == production.ranking_model
+    assert kept["ranking"]["threshold"] == production.ranking_threshold
+    fitted = calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path, ranking="fitted")
+    assert "ranking" not in fitted and fitted["model"] == kept["model"]
+    # Recalibrating a bundle that already has a ranking keeps that ranking, not its reporter (and
+    # reuses the samples: the cache is keyed by the ranking that chose them).
+    again = calibrate(bundle.with_confidence(kept), [one_frame_split], seed=5, cache=tmp_path)
+    assert len(list(tmp_path.iterdir())) == 1
+    assert again["ranking"] == kept["ranking"]
+    with pytest.raises(ValueError, match="ranking"):
+        calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path, ranking="new")

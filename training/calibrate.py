@@ -24,6 +24,7 @@ visible box, and with no boxes.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
@@ -118,8 +119,10 @@ def cached_samples(estimator: PoseEstimator, split: str | Path, seed: int, max_f
     if cache is None:
         return collect_samples(estimator, split, seed, max_frames)
     bundle = estimator.bundle
-    # The evidence revision in the name: samples collected before a feature changed are not reused.
-    name = f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}-e{EVIDENCE_REVISION}.json"
+    # The evidence revision in the name: samples collected before a feature changed are not reused;
+    # and the ranking's hash: another ranking chooses other poses.
+    ranking = hashlib.sha256(estimator.ranking_model.model_dump_json().encode()).hexdigest()[:8]
+    name = f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}-e{EVIDENCE_REVISION}-r{ranking}.json"
     path = cache / name
     if path.is_file():
         return [Sample(tuple(s["features"]), bool(s["right"]), s["kind"]) for s in json.loads(path.read_text())]
@@ -246,10 +249,18 @@ def calibrate(
     eval_max_frames: int | None = None,
     samples_out: dict[str, list[Sample]] | None = None,
     cache: Path | None = None,
+    ranking: str = "kept",
 ) -> dict[str, Any]:
     """Fit the confidence on `splits` (never the test split) and report it: the manifest's
-    `confidence` section ({"model", "threshold", "calibration"}). `samples_out`, when given,
-    receives the labelled samples ("fit", "held_out")."""
+    `confidence` section ({"model", "threshold", "calibration"}, and "ranking"). `samples_out`,
+    when given, receives the labelled samples ("fit", "held_out").
+
+    The samples are the poses that `bundle`'s ranking confidence chose. With `ranking` "kept" the
+    section keeps that one as its "ranking", so the service's search stays the one the fit saw
+    and the fitted model only reports; with "fitted" the new model chooses too (and the search
+    it changes was never calibrated)."""
+    if ranking not in ("kept", "fitted"):
+        raise ValueError(f"ranking must be 'kept' or 'fitted', got {ranking!r}")
     estimator = PoseEstimator(bundle)
     fit_samples = [s for i, split in enumerate(splits) for s in cached_samples(estimator, split, seed + i, max_frames, cache)]
     labels = np.array([s.right for s in fit_samples], bool)
@@ -268,6 +279,8 @@ def calibrate(
     if samples_out is not None:
         samples_out["fit"] = fit_samples
     section: dict[str, Any] = {"model": model.model_dump(mode="json"), "threshold": THRESHOLD, "calibration": report}
+    if ranking == "kept":
+        section["ranking"] = {"model": estimator.ranking_model.model_dump(mode="json"), "threshold": estimator.ranking_threshold}
     # The new confidence in the searches that follow (the caller's bundle keeps its own).
     scored = PoseEstimator(bundle.with_confidence(section))
     if eval_split is not None:
@@ -295,6 +308,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", default=None, help="write the labelled samples here (JSON)")
     parser.add_argument("--cache", type=Path, default=None, help="keep each calibration split's samples here (reused when present)")
     parser.add_argument("--collect-only", action="store_true", help="fill --cache with the splits' samples, fit nothing")
+    parser.add_argument(
+        "--ranking",
+        choices=("kept", "fitted"),
+        default="kept",
+        help="which confidence chooses among candidate poses: kept (the one the samples were collected under) or fitted (the new one)",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -317,6 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         eval_max_frames=args.eval_max_frames,
         samples_out=samples,
         cache=args.cache,
+        ranking=args.ranking,
     )
     if args.samples:
         Path(args.samples).write_text(json.dumps({k: [asdict(s) for s in v] for k, v in samples.items()}))

@@ -160,7 +160,9 @@ def publish_networks(
         **(extra or {}),
     }
     if confidence is not None:
-        ConfidenceModel.model_validate(confidence["model"])  # refuse a malformed section before any work
+        # Refuse a malformed section before any work.
+        for part in (confidence, confidence.get("ranking") or {"model": confidence["model"]}):
+            ConfidenceModel.model_validate(part["model"])
         manifest["confidence"] = confidence
     if calib_split or eval_split:
         from safetensors.torch import load as load_safetensors
