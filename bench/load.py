@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.metrics import format_table  # noqa: E402
 from records import record, write_records  # noqa: E402
+from service.client import retry_delay  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 LOOPBACK = {"127.0.0.1", "localhost", "::1"}
@@ -115,8 +116,9 @@ def _clients(
                         latencies.append(elapsed)
                     elif status == "503":
                         rejected.append(elapsed)
-                if honour_retry_after and retry_after > 0:
-                    time.sleep(max(0.0, min(retry_after, deadline - time.monotonic())))
+                delay = retry_delay(503, retry_after, 0, math.inf) if honour_retry_after and retry_after > 0 else None
+                if delay is not None:  # as PoseClient(retries=..) waits
+                    time.sleep(max(0.0, min(delay, deadline - time.monotonic())))
 
     threads = [threading.Thread(target=client) for _ in range(clients)]
     for t in threads:

@@ -12,7 +12,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import sys
 import threading
 from collections.abc import AsyncIterator
 
@@ -128,8 +127,6 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.cpu_threads:
             torch.set_num_threads(settings.cpu_threads)
-        if settings.gil_switch_ms:
-            sys.setswitchinterval(settings.gil_switch_ms / 1e3)
         engine.start()
         watcher = asyncio.create_task(reloader.run(), name="pose-reloader")
         log.info(

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import random
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -132,10 +133,15 @@ def _raise_for_error(response: httpx.Response) -> None:
     )
 
 
-def _retry_delay(exc: PoseServiceError, attempt: int, max_wait_s: float) -> float | None:
-    if exc.status != 503:
+def retry_delay(status: int, retry_after: float | None, attempt: int, max_wait_s: float) -> float | None:
+    """Seconds to wait before re-sending an answer with `status` (None: do not retry; only 503s
+    are retried): its Retry-After (else 0.5 s x 2^attempt) stretched by a random 0-50 %, capped
+    at `max_wait_s`. The jitter keeps clients refused together from all coming back on the same
+    beat (a thundering herd)."""
+    if status != 503:
         return None
-    return min(max_wait_s, exc.retry_after if exc.retry_after is not None else 0.5 * 2**attempt)
+    base = retry_after if retry_after is not None else 0.5 * 2**attempt
+    return min(max_wait_s, base * random.uniform(1.0, 1.5))
 
 
 class PoseClient:
@@ -178,7 +184,7 @@ class PoseClient:
                 _raise_for_error(response)
                 return EstimateResponse.model_validate(response.json())
             except PoseServiceError as exc:
-                delay = _retry_delay(exc, attempt, self.max_retry_wait_s)
+                delay = retry_delay(exc.status, exc.retry_after, attempt, self.max_retry_wait_s)
                 if delay is None or attempt == self.retries:
                     raise
                 time.sleep(delay)
@@ -258,7 +264,7 @@ class AsyncPoseClient:
                 _raise_for_error(response)
                 return EstimateResponse.model_validate(response.json())
             except PoseServiceError as exc:
-                delay = _retry_delay(exc, attempt, self.max_retry_wait_s)
+                delay = retry_delay(exc.status, exc.retry_after, attempt, self.max_retry_wait_s)
                 if delay is None or attempt == self.retries:
                     raise
                 await asyncio.sleep(delay)

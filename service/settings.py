@@ -73,11 +73,6 @@ class Settings(BaseSettings):
     # Torch runs in the device thread and in every solve thread, each with its own OpenMP team: a
     # box-free request took 8-9 s through HTTP on 2 cores with torch's default, 4-5 s with 1 (docs/service.md).
     cpu_threads: int | None = Field(1, ge=1, description="torch intra-op threads, process-wide (unset: torch's choice)")
-    # The event loop takes the GIL back from a solve thread's Python only at the switch interval
-    # (CPython's default 5 ms), once per step of a request: a 503 waited up to ~0.3 s (docs/service.md).
-    gil_switch_ms: float | None = Field(
-        None, gt=0, le=100, description="GIL switch interval in ms, process-wide (sys.setswitchinterval; unset: Python's 5 ms)"
-    )
 
     # Connections (uvicorn).
     max_connections: int = Field(256, ge=1, description="open connections + in-flight requests (uvicorn limit_concurrency); 503 above")

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.client import encode_request, load_intrinsics
+from service.client import encode_request, load_intrinsics, retry_delay
 from service.decode import decode_estimate, parse_detections, parse_intrinsics, parse_objects
 from service.errors import ApiError
 from service.imaging import decode_depth, decode_rgb, read_header
@@ -163,3 +163,13 @@ def test_the_stage_names_are_the_ones_metrics_and_the_schema_know() -> None:
     exposed = ServiceMetrics().render().decode()
     for stage in STAGES:
         assert f'pose_stage_duration_seconds_count{{stage="{stage}"}}' in exposed, stage
+
+
+def test_client_retries_only_503s_after_a_jittered_retry_after() -> None:
+    assert retry_delay(400, 2.0, 0, 5.0) is None and retry_delay(500, None, 0, 5.0) is None
+    delays = [retry_delay(503, 2.0, 0, 60.0) for _ in range(200)]
+    assert all(d is not None and 2.0 <= d <= 3.0 for d in delays)
+    assert len({round(d, 3) for d in delays if d is not None}) > 100  # spread, not one beat
+    assert retry_delay(503, 30.0, 0, 5.0) == 5.0  # capped
+    # Without a Retry-After: 0.5 s doubling per attempt, stretched as well.
+    assert 2.0 <= (retry_delay(503, None, 2, 60.0) or 0) <= 3.0
