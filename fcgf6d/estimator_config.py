@@ -15,7 +15,7 @@ __all__ = ["EstimatorConfig", "parse_estimator_settings"]
 class EstimatorConfig(BaseModel):
     """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint.
 
-    The defaults are production's (`lmo@14`); a checkpoint's manifest (`estimator`) narrows them
+    The defaults are production's (`lmo@15`, whose search is `lmo@14`'s); a checkpoint's manifest (`estimator`) narrows them
     for that model, and the service's settings (`POSE_ESTIMATOR__*`) win over both. Until lmo@13
     the defaults were the paper's (10,000 uniform iterations, mutual matches, one hypothesis, no
     fallback): versions whose manifests left such a field unset now run with these (lmo@1-9 fall
@@ -85,6 +85,10 @@ class EstimatorConfig(BaseModel):
     # view stop early: on the second tune split (seed 3001) -50 cut the crops per frame from 20.7
     # to 16.9 at the same ADD(S)-0.1d (docs/detection_free.md).
     proposal_min_score: float = -50.0
+    # A proposal's centre is a guess (a quarter diameter behind the seen surface), while training
+    # centred its crops on the object: with this, a proposal whose pose is still below
+    # `proposal_stop_confidence` gets one more crop centred on the posed model (in "proposal_crops").
+    proposal_recentre: bool = False
     proposal: ProposalConfig = ProposalConfig()
     seed: int = 0
 

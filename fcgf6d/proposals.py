@@ -35,7 +35,7 @@ from fcgf6d.frames import Detection
 from fcgf6d.geometry import voxelize
 from fcgf6d.registration.appearance import chromaticity
 
-__all__ = ["ProposalConfig", "chroma_histogram", "is_neutral", "object_proposals", "remove_planes", "sphere_box"]
+__all__ = ["ProposalConfig", "chroma_histogram", "is_neutral", "object_proposals", "proposal_box", "remove_planes", "sphere_box"]
 
 
 class ProposalConfig(BaseModel):
@@ -155,6 +155,12 @@ def sphere_box(centre_mm: np.ndarray, radius_mm: float, K: np.ndarray, size: tup
     return (x0, y0, max(x1 - x0, 1.0), max(y1 - y0, 1.0))
 
 
+def proposal_box(centre_mm: np.ndarray, diameter_mm: float, K: np.ndarray, size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """The pixel box of a proposal at `centre_mm` for an object of `diameter_mm`: its sphere of
+    0.6 diameters (the object's half-diameter and a margin), clipped to an image of `size` (h, w)."""
+    return sphere_box(centre_mm, 0.6 * diameter_mm, K, size)
+
+
 def object_proposals(
     points_mm: np.ndarray,
     colors: np.ndarray,
@@ -231,7 +237,7 @@ def object_proposals(
             surfaces.append(surface)
             # The object's centre lies behind its seen surface, about a quarter diameter deep.
             centre = surface + surface / max(np.linalg.norm(surface), 1e-6) * 0.25 * diameter_mm
-            chosen.append(Proposal(centre, sphere_box(centre, 0.6 * diameter_mm, K, image_size), float(scores[i])))
+            chosen.append(Proposal(centre, proposal_box(centre, diameter_mm, K, image_size), float(scores[i])))
         out[obj_id] = chosen
     return out
 

@@ -45,6 +45,7 @@ from fcgf6d.frames import (
     SceneFeatures,
     points_in_boxes,
 )
+from fcgf6d.proposals import proposal_box
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search import CloudFeatures, ObjectSearch, more_confident, pose_result
 
@@ -236,14 +237,23 @@ class SearchPolicy:
     def _proposal_plan(self, request: _Request, entry: ObjectEntry, proposals: list) -> Plan:
         """The object's later-ranked proposals, one per round, while it is unsettled."""
         regions = request.regions[entry.id]
-        for proposal in proposals[1:]:
-            settled = any(r.best is not None and r.best.confidence >= self.cfg.proposal_stop_confidence for r in regions)
-            if (request.max_instances == 1 and settled) or proposal.score < self.cfg.proposal_min_score:
-                return  # proposals come best-scored first: the rest have less colour evidence still
-            region = Region(entry, proposal.bbox, None)
-            regions.append(region)
-            (pose,) = yield [_CropRequest(entry, proposal.bbox, proposal.centre_mm, "proposal_crops")]
-            region.offer(pose)
+        stop = self.cfg.proposal_stop_confidence
+        for rank, proposal in enumerate(proposals):
+            if rank > 0:
+                settled = any(r.best is not None and r.best.confidence >= stop for r in regions)
+                if (request.max_instances == 1 and settled) or proposal.score < self.cfg.proposal_min_score:
+                    return  # proposals come best-scored first: the rest have less colour evidence still
+                regions.append(Region(entry, proposal.bbox, None))
+                (pose,) = yield [_CropRequest(entry, proposal.bbox, proposal.centre_mm, "proposal_crops")]
+                regions[-1].offer(pose)
+            elif not regions:
+                continue
+            region = regions[-1]
+            if self.cfg.proposal_recentre and region.best is not None and region.best.confidence < stop:
+                centre = request.searches[entry.id].posed_centre(region.best)
+                bbox = proposal_box(centre, entry.diameter_mm, request.scene.K, request.scene.depth_mm.shape)
+                (pose,) = yield [_CropRequest(entry, bbox, centre, "proposal_crops")]
+                region.offer(pose)
 
     def _box_plan(self, request: _Request, region: Region) -> Plan:
         """Re-centred and fallback crops of one box region (see the module doc)."""

@@ -440,3 +440,35 @@ def test_later_proposals_need_colour_evidence(scene) -> None:
             assert all(n == 1 for n in searched.values()), searched
     with_second = sum(1 for oid in asked if len(prepared.proposals[oid]) > 1)
     assert passes[-1e9] == with_second > 0 and passes[1e9] == 0, passes
+
+
+def test_proposal_recentre_adds_one_crop_per_doubtful_proposal_and_never_lowers_a_best_pose(scene) -> None:
+    """With `proposal_recentre`, each searched proposal whose pose stays below the stop
+    confidence gets one more crop centred on the posed model: twice the crops here (nothing
+    settles at 1.0), and each object's best confidence is at least what it was without."""
+    frame, catalogue, _ = scene
+    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(11))
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    asked = sorted({i.obj_id for i in frame.instances})
+    crops: dict[bool, int] = {}
+    best: dict[bool, dict[int, float]] = {}
+    for recentre in (False, True):
+        cfg = EstimatorConfig(
+            ransac_iterations=1000,
+            proposals_per_object=2,
+            proposals_per_neutral_object=2,
+            proposal_stop_confidence=1.0,
+            proposal_min_score=-1e9,
+            proposal_recentre=recentre,
+        )
+        estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
+        prepared = estimator.prepare(rgbd, [], objects=asked)
+        feats = estimator.scene_features([prepared])[0]
+        calls = _count_policy_passes(estimator)
+        regions, timings = estimator.policy.search(prepared, feats, [(bundle.objects[i], None) for i in asked], 1, 0.0, False)
+        crops[recentre] = sum(len(objects) for objects in calls)
+        best[recentre] = {oid: max((r.best.confidence for r in rs if r.best is not None), default=0.0) for oid, rs in regions.items()}
+        searched = sum(1 for rs in regions.values() for r in rs if r.best is not None)
+    # Every searched proposal with a pose (rank 0 included) asked for one re-centred crop.
+    assert crops[True] == crops[False] + searched, crops
+    assert all(best[True][oid] >= best[False][oid] for oid in asked), best
