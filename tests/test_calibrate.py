@@ -141,3 +141,13 @@ def test_calibrate_keeps_the_ranking_its_samples_were_chosen_by(production, one_
     assert again["ranking"] == kept["ranking"]
     with pytest.raises(ValueError, match="ranking"):
         calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path, ranking="new")
+
+
+def test_random_boxes_lie_in_the_image_and_follow_their_seed() -> None:
+    from training.calibrate import _random_boxes
+
+    boxes = _random_boxes(np.random.default_rng(4), (480, 640), 50)
+    assert boxes == _random_boxes(np.random.default_rng(4), (480, 640), 50)
+    for x, y, w, h in boxes:
+        assert 40 <= w <= 200 and 40 <= h <= 200
+        assert 0 <= x and x + w <= 640 and 0 <= y and y + h <= 480

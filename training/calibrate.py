@@ -18,7 +18,7 @@ client makes, each labelled right or wrong against the ground truth (`SAMPLE_KIN
 The report gives the fit's ROC AUC and recall at the threshold, the same on a held-out split,
 and on real frames without any catalogue object (`--real-negatives`, BOP layout without masks:
 `data/real_ycbv/test`) how many answers reach the threshold with each object given every
-visible box, and with no boxes.
+visible box, given random boxes on the clutter, and with no boxes.
 """
 
 from __future__ import annotations
@@ -215,27 +215,44 @@ def _read_real_frames(split: str | Path) -> list[tuple[Frame, list[tuple[float, 
     return frames
 
 
-def real_negative_report(estimator: PoseEstimator, split: str | Path, threshold: float = THRESHOLD) -> dict[str, Any]:
+def _random_boxes(rng: np.random.Generator, size: tuple[int, int], count: int) -> list[tuple[float, float, float, float]]:
+    """`count` boxes (x, y, w, h) anywhere in an image of `size` (h, w), 40-200 px a side: boxes
+    a detector might put on clutter."""
+    h, w = size
+    boxes = []
+    for _ in range(count):
+        bw, bh = rng.uniform(40, min(200, w), 2) if w > 40 and h > 40 else (w, h)
+        bh = min(bh, h)
+        boxes.append((float(rng.uniform(0, w - bw)), float(rng.uniform(0, h - bh)), float(bw), float(bh)))
+    return boxes
+
+
+def real_negative_report(
+    estimator: PoseEstimator, split: str | Path, threshold: float = THRESHOLD, random_boxes: int = 5, seed: int = 0
+) -> dict[str, Any]:
     """On real frames that hold no catalogue object: every answer is wrong. Counts the answers
-    at or above the threshold with each object given each visible box (decoys), and with none."""
-    decoys: list[float] = []
-    no_boxes: list[float] = []
+    at or above the threshold with each object given each visible box (decoys), each of
+    `random_boxes` random boxes per frame (clutter, drawn from `seed`), and no box at all."""
+    rng = np.random.default_rng(seed)
+    scores: dict[str, list[float]] = {"decoy_boxes": [], "random_boxes": [], "no_boxes": []}
     for frame, boxes in _read_real_frames(split):
         ids = sorted(estimator.bundle.objects)
-        dets = [Detection(obj, box) for box in boxes for obj in ids]
-        if dets:
+        for kind, kind_boxes in (("decoy_boxes", boxes), ("random_boxes", _random_boxes(rng, np.shape(frame.depth)[:2], random_boxes))):
+            dets = [Detection(obj, box) for box in kind_boxes for obj in ids]
+            if not dets:
+                continue
             scene = estimator.prepare(frame, dets, objects=ids)
             feats = estimator.scene_features([scene])[0]
             for det in dets:
-                decoys.append(max((p.confidence for p in _boxed_poses(estimator, scene, feats, det)), default=0.0))
+                scores[kind].append(max((p.confidence for p in _boxed_poses(estimator, scene, feats, det)), default=0.0))
         result = estimator.estimate(frame)
         found = {p.object_id: p.confidence for p in result.poses}
-        no_boxes += [found.get(obj, 0.0) for obj in ids]
+        scores["no_boxes"] += [found.get(obj, 0.0) for obj in ids]
 
-    def summary(scores: list[float]) -> dict[str, Any]:
-        return {"answers": len(scores), "confident": int(sum(s >= threshold for s in scores)), "max": float(max(scores, default=0.0))}
+    def summary(values: list[float]) -> dict[str, Any]:
+        return {"answers": len(values), "confident": int(sum(v >= threshold for v in values)), "max": float(max(values, default=0.0))}
 
-    return {"split": str(split), "decoy_boxes": summary(decoys), "no_boxes": summary(no_boxes)}
+    return {"split": str(split), **{kind: summary(values) for kind, values in scores.items()}}
 
 
 def calibrate(

@@ -179,9 +179,11 @@ def _calibration(calibration: dict[str, Any]) -> str:
             text += f"; held-out AUC {_fmt(held.get('roc_auc'), 3)}, recall {_fmt(held.get('recall'), 3)}"
         real = calibration.get("real_negatives")
         if real:
+            random = real.get("random_boxes")  # in reports written after lmo@15
             text += (
                 f"; real negatives >= threshold: {real['decoy_boxes']['confident']}/{real['decoy_boxes']['answers']} decoy boxes, "
-                f"{real['no_boxes']['confident']}/{real['no_boxes']['answers']} without boxes"
+                + (f"{random['confident']}/{random['answers']} random boxes, " if random else "")
+                + f"{real['no_boxes']['confident']}/{real['no_boxes']['answers']} without boxes"
             )
         return text
     text = f"{calibration.get('samples', '?')} poses ({calibration.get('positives', '?')} right"
