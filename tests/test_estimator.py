@@ -413,6 +413,20 @@ def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
     assert timings["fallback"] > 0.0 and timings["proposal_crops"] > 0.0
 
 
+def _unsettled_box_free_search(bundle, oracle, rgbd: Frame, asked: list[int], **settings):
+    """The search of `asked` without boxes, 2 proposals each and nothing ever settled (stop at
+    1.0), with the oracle for every crop: (prepared scene, regions, object ids per extra pass)."""
+    cfg = EstimatorConfig(
+        ransac_iterations=1000, proposals_per_object=2, proposals_per_neutral_object=2, proposal_stop_confidence=1.0, **settings
+    )
+    estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
+    prepared = estimator.prepare(rgbd, [], objects=asked)
+    feats = estimator.scene_features([prepared])[0]
+    calls = _count_policy_passes(estimator)
+    regions, _ = estimator.policy.search(prepared, feats, [(bundle.objects[i], None) for i in asked], 1, 0.0, False)
+    return prepared, regions, calls
+
+
 def test_later_proposals_need_colour_evidence(scene) -> None:
     """A later-ranked proposal whose colour score is below `proposal_min_score` is not searched:
     the unsettled object stops at its first crop, and no extra crop goes through the network."""
@@ -422,18 +436,7 @@ def test_later_proposals_need_colour_evidence(scene) -> None:
     asked = sorted({i.obj_id for i in frame.instances})
     passes: dict[float, int] = {}
     for min_score in (-1e9, 1e9):
-        cfg = EstimatorConfig(
-            ransac_iterations=1000,
-            proposals_per_object=2,
-            proposals_per_neutral_object=2,
-            proposal_stop_confidence=1.0,
-            proposal_min_score=min_score,
-        )
-        estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
-        prepared = estimator.prepare(rgbd, [], objects=asked)
-        feats = estimator.scene_features([prepared])[0]
-        calls = _count_policy_passes(estimator)
-        regions, _ = estimator.policy.search(prepared, feats, [(bundle.objects[i], None) for i in asked], 1, 0.0, False)
+        prepared, regions, calls = _unsettled_box_free_search(bundle, oracle, rgbd, asked, proposal_min_score=min_score)
         passes[min_score] = sum(len(objects) for objects in calls)
         searched = {oid: len(r) for oid, r in regions.items()}
         if min_score > 0:
@@ -453,19 +456,7 @@ def test_proposal_recentre_adds_one_crop_per_doubtful_proposal_and_never_lowers_
     crops: dict[bool, int] = {}
     best: dict[bool, dict[int, float]] = {}
     for recentre in (False, True):
-        cfg = EstimatorConfig(
-            ransac_iterations=1000,
-            proposals_per_object=2,
-            proposals_per_neutral_object=2,
-            proposal_stop_confidence=1.0,
-            proposal_min_score=-1e9,
-            proposal_recentre=recentre,
-        )
-        estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
-        prepared = estimator.prepare(rgbd, [], objects=asked)
-        feats = estimator.scene_features([prepared])[0]
-        calls = _count_policy_passes(estimator)
-        regions, timings = estimator.policy.search(prepared, feats, [(bundle.objects[i], None) for i in asked], 1, 0.0, False)
+        _, regions, calls = _unsettled_box_free_search(bundle, oracle, rgbd, asked, proposal_min_score=-1e9, proposal_recentre=recentre)
         crops[recentre] = sum(len(objects) for objects in calls)
         best[recentre] = {oid: max((r.best.confidence for r in rs if r.best is not None), default=0.0) for oid, rs in regions.items()}
         searched = sum(1 for rs in regions.values() for r in rs if r.best is not None)
