@@ -54,6 +54,7 @@ class ProposalConfig(BaseModel):
     centre_spacing_mm: float = Field(35.0, gt=0, description="candidate centres per cluster, this far apart")
     chroma_bins: int = Field(32, ge=4, le=64)
     llr_clip: float = Field(3.0, gt=0, description="|log-ratio| of one point's colour is clipped to this")
+    box_radius: float = Field(0.6, gt=0, le=2, description="a proposal's pixel box: its sphere of this many diameters")
     seed: int = 0
 
 
@@ -155,10 +156,13 @@ def sphere_box(centre_mm: np.ndarray, radius_mm: float, K: np.ndarray, size: tup
     return (x0, y0, max(x1 - x0, 1.0), max(y1 - y0, 1.0))
 
 
-def proposal_box(centre_mm: np.ndarray, diameter_mm: float, K: np.ndarray, size: tuple[int, int]) -> tuple[float, float, float, float]:
+def proposal_box(
+    centre_mm: np.ndarray, diameter_mm: float, K: np.ndarray, size: tuple[int, int], radius: float = 0.6
+) -> tuple[float, float, float, float]:
     """The pixel box of a proposal at `centre_mm` for an object of `diameter_mm`: its sphere of
-    0.6 diameters (the object's half-diameter and a margin), clipped to an image of `size` (h, w)."""
-    return sphere_box(centre_mm, 0.6 * diameter_mm, K, size)
+    `radius` diameters (`ProposalConfig.box_radius`: the object's half-diameter and a margin),
+    clipped to an image of `size` (h, w)."""
+    return sphere_box(centre_mm, radius * diameter_mm, K, size)
 
 
 def object_proposals(
@@ -237,7 +241,7 @@ def object_proposals(
             surfaces.append(surface)
             # The object's centre lies behind its seen surface, about a quarter diameter deep.
             centre = surface + surface / max(np.linalg.norm(surface), 1e-6) * 0.25 * diameter_mm
-            chosen.append(Proposal(centre, proposal_box(centre, diameter_mm, K, image_size), float(scores[i])))
+            chosen.append(Proposal(centre, proposal_box(centre, diameter_mm, K, image_size, cfg.box_radius), float(scores[i])))
         out[obj_id] = chosen
     return out
 

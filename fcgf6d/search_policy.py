@@ -251,7 +251,7 @@ class SearchPolicy:
             region = regions[-1]
             if self.cfg.proposal_recentre and region.best is not None and region.best.confidence < stop:
                 centre = request.searches[entry.id].posed_centre(region.best)
-                bbox = proposal_box(centre, entry.diameter_mm, request.scene.K, request.scene.depth_mm.shape)
+                bbox = proposal_box(centre, entry.diameter_mm, request.scene.K, request.scene.depth_mm.shape, self.cfg.proposal.box_radius)
                 (pose,) = yield [_CropRequest(entry, bbox, centre, "proposal_crops")]
                 region.offer(pose)
 

@@ -56,6 +56,13 @@ def test_proposals_of_one_object_are_distinct_ranked_and_inside_the_image(render
     assert all(np.allclose(a.centre_mm, b.centre_mm) for i in proposals for a, b in zip(proposals[i], again[i]))
     dets = proposal_detections(proposals, 0)
     assert all(isinstance(d, Detection) and d.centre_mm is not None for d in dets) and len(dets) == len(specs)
+    # `box_radius` sizes the boxes only: the same centres, each box the sphere of that many diameters.
+    narrow = object_proposals(cloud.points_mm, cloud.colors, frame.K, frame.depth.shape, specs, 4, ProposalConfig(box_radius=0.4))
+    for obj_id, diameter, _ in specs:
+        for wide_p, narrow_p in zip(proposals[obj_id], narrow[obj_id]):
+            np.testing.assert_allclose(narrow_p.centre_mm, wide_p.centre_mm)
+            assert narrow_p.bbox == sphere_box(narrow_p.centre_mm, 0.4 * diameter, frame.K, frame.depth.shape)
+            assert narrow_p.bbox[2] <= wide_p.bbox[2] and narrow_p.bbox[3] <= wide_p.bbox[3]
 
 
 def test_remove_planes_drops_a_table_and_keeps_what_stands_on_it() -> None:
