@@ -151,3 +151,13 @@ def test_random_boxes_lie_in_the_image_and_follow_their_seed() -> None:
     for x, y, w, h in boxes:
         assert 40 <= w <= 200 and 40 <= h <= 200
         assert 0 <= x and x + w <= 640 and 0 <= y and y + h <= 480
+
+
+def test_calibration_under_other_search_settings_collects_its_own_samples(production, one_frame_split, tmp_path) -> None:
+    """`estimator_settings` calibrate under the search a version will publish: its samples are
+    cached apart from the checkpoint's own search (the cache is keyed by the settings too)."""
+    bundle = production.bundle
+    calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path)
+    narrow = calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path, estimator_settings={"proposal": {"box_radius": 0.4}})
+    assert len(list(tmp_path.iterdir())) == 2
+    assert narrow["calibration"]["fit"]["samples"] > 0

@@ -37,6 +37,7 @@ import torch
 
 from fcgf6d.bundle import ModelBundle, load_bundle_from_store
 from fcgf6d.estimator import Detection, Frame, PoseEstimator
+from fcgf6d.estimator_config import EstimatorConfig, parse_estimator_settings
 from fcgf6d.metrics import add_or_adds
 from fcgf6d.registration import EVIDENCE_REVISION, FEATURE_NAMES, ConfidenceModel, roc_auc
 from model_store import ModelStore, default_root
@@ -120,9 +121,12 @@ def cached_samples(estimator: PoseEstimator, split: str | Path, seed: int, max_f
         return collect_samples(estimator, split, seed, max_frames)
     bundle = estimator.bundle
     # The evidence revision in the name: samples collected before a feature changed are not reused;
-    # and the ranking's hash: another ranking chooses other poses.
+    # and the hashes of the ranking and of the search settings: others choose other poses.
     ranking = hashlib.sha256(estimator.ranking_model.model_dump_json().encode()).hexdigest()[:8]
-    name = f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}-e{EVIDENCE_REVISION}-r{ranking}.json"
+    search = hashlib.sha256(estimator.cfg.model_dump_json(exclude={"evidence_features"}).encode()).hexdigest()[:8]
+    name = (
+        f"{bundle.name}@{bundle.version}-{Path(split).name}-seed{seed}-{max_frames or 'all'}-e{EVIDENCE_REVISION}-r{ranking}-s{search}.json"
+    )
     path = cache / name
     if path.is_file():
         return [Sample(tuple(s["features"]), bool(s["right"]), s["kind"]) for s in json.loads(path.read_text())]
@@ -267,6 +271,7 @@ def calibrate(
     samples_out: dict[str, list[Sample]] | None = None,
     cache: Path | None = None,
     ranking: str = "kept",
+    estimator_settings: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Fit the confidence on `splits` (never the test split) and report it: the manifest's
     `confidence` section ({"model", "threshold", "calibration"}, and "ranking"). `samples_out`,
@@ -275,10 +280,12 @@ def calibrate(
     The samples are the poses that `bundle`'s ranking confidence chose. With `ranking` "kept" the
     section keeps that one as its "ranking", so the service's search stays the one the fit saw
     and the fitted model only reports; with "fitted" the new model chooses too (and the search
-    it changes was never calibrated)."""
+    it changes was never calibrated). `estimator_settings` (validated `EstimatorConfig` fields)
+    lie over the checkpoint's tuned ones, to calibrate under the search a version will publish."""
     if ranking not in ("kept", "fitted"):
         raise ValueError(f"ranking must be 'kept' or 'fitted', got {ranking!r}")
-    estimator = PoseEstimator(bundle)
+    cfg = EstimatorConfig.model_validate(estimator_settings) if estimator_settings else None
+    estimator = PoseEstimator(bundle, cfg)
     fit_samples = [s for i, split in enumerate(splits) for s in cached_samples(estimator, split, seed + i, max_frames, cache)]
     labels = np.array([s.right for s in fit_samples], bool)
     if not 0 < labels.sum() < len(labels):
@@ -299,7 +306,7 @@ def calibrate(
     if ranking == "kept":
         section["ranking"] = {"model": estimator.ranking_model.model_dump(mode="json"), "threshold": estimator.ranking_threshold}
     # The new confidence in the searches that follow (the caller's bundle keeps its own).
-    scored = PoseEstimator(bundle.with_confidence(section))
+    scored = PoseEstimator(bundle.with_confidence(section), cfg)
     if eval_split is not None:
         held_out = cached_samples(scored, eval_split, seed + 1000, eval_max_frames, None)
         report["held_out"] = {"split": str(eval_split), **score_samples(model, held_out)}
@@ -325,6 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", default=None, help="write the labelled samples here (JSON)")
     parser.add_argument("--cache", type=Path, default=None, help="keep each calibration split's samples here (reused when present)")
     parser.add_argument("--collect-only", action="store_true", help="fill --cache with the splits' samples, fit nothing")
+    parser.add_argument("--estimator", default=None, help="estimator settings over the checkpoint's tuned ones, JSON")
     parser.add_argument(
         "--ranking",
         choices=("kept", "fitted"),
@@ -334,11 +342,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    try:
+        settings = parse_estimator_settings(args.estimator) if args.estimator else None
+    except ValueError as exc:
+        parser.error(f"--estimator: {exc}")
     bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model)
     if args.collect_only:
         if args.cache is None:
             parser.error("--collect-only needs --cache")
-        estimator = PoseEstimator(bundle)
+        estimator = PoseEstimator(bundle, EstimatorConfig.model_validate(settings) if settings else None)
         for i, split in enumerate(args.split):
             print(f"{split}: {len(cached_samples(estimator, split, args.seed + i, args.max_frames, args.cache))} samples")
         return 0
@@ -354,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
         samples_out=samples,
         cache=args.cache,
         ranking=args.ranking,
+        estimator_settings=settings,
     )
     if args.samples:
         Path(args.samples).write_text(json.dumps({k: [asdict(s) for s in v] for k, v in samples.items()}))
