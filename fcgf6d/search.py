@@ -5,6 +5,7 @@ regions it searches.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 
@@ -17,10 +18,12 @@ from fcgf6d.frames import PoseResult, PreparedScene, SceneCrop
 from fcgf6d.geometry import backproject
 from fcgf6d.matching import mutual_nearest
 from fcgf6d.registration import (
+    FEATURE_NAMES,
     ConfidenceModel,
     Registration,
     RegistrationConfig,
     confidence_features,
+    outline_evidence,
     point_spacing_mm,
     refine_icp,
     register_hypotheses,
@@ -119,6 +122,18 @@ class ObjectSearch:
             outline=self.outline,
         )
         return float(self.confidence_model(features)), R, t, features, reg.inlier_count
+
+    def with_outline(self, scene: PreparedScene, pose: PoseResult) -> PoseResult:
+        """`pose` with the ``outline_continuity`` of its evidence computed (for a pose scored
+        without it, when only the reported confidence needs it)."""
+        start = time.perf_counter()
+        share = outline_evidence(
+            self.obj_points, self.obj_normals, pose.R, pose.t, scene.depth_mm, scene.K, self.tol_mm, self.spacing_mm, scene.observation()
+        )
+        self.timings["registration"] += (time.perf_counter() - start) * 1e3
+        evidence = list(pose.evidence)
+        evidence[FEATURE_NAMES.index("outline_continuity")] = share
+        return dataclasses.replace(pose, evidence=tuple(evidence))
 
     def _refined(self, scene: PreparedScene, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Point-to-plane ICP of the model against the full-resolution depth around the pose."""

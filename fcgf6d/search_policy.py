@@ -123,8 +123,11 @@ class SearchPolicy:
     ) -> None:
         self.bundle, self.cfg, self.confidence_model = bundle, cfg, confidence_model
         self.cloud_features, self.instance_threshold, self.reported = cloud_features, instance_threshold, reported
-        models = (confidence_model, *(reported[:1] if reported else ()))
-        self.outline = cfg.evidence_features == "all" or any("outline_continuity" in m.feature_names for m in models)
+        # The outline evidence costs about 1 ms per scored pose: computed for every candidate only
+        # where it ranks them (or everything is collected); for the chosen poses alone where only
+        # the reported confidence scores it.
+        self.outline = cfg.evidence_features == "all" or "outline_continuity" in confidence_model.feature_names
+        self.outline_for_report = not self.outline and reported is not None and "outline_continuity" in reported[0].feature_names
 
     def solve(
         self,
@@ -140,18 +143,21 @@ class SearchPolicy:
         object then instance, ids without a pose, stage timings in ms summed over objects)."""
         # The caller's floor is on the reported score; a separate ranking searches without one.
         search_floor = min_confidence if self.reported is None else 0.0
-        regions, timings = self.search(scene, scene_feats, objects, max_instances, search_floor, refine, should_stop)
+        request = _Request(scene, max_instances, search_floor, {}, dict.fromkeys(SOLVE_STAGES, 0.0), should_stop)
+        regions = self._search(request, scene_feats, objects, refine)
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry, _ in objects:
             candidates = [p for r in regions[entry.id] for p in (r.best, *r.extra)]
             chosen = choose_instances(entry, candidates, max_instances, search_floor, self.instance_threshold)
+            if self.outline_for_report:
+                chosen = [request.searches[entry.id].with_outline(scene, p) for p in chosen]
             if self.reported is not None:
                 chosen = rescored(chosen, *self.reported, min_confidence)
             poses.extend(chosen)
             if not chosen:
                 not_found.append(entry.id)
-        return sorted(poses, key=lambda p: (p.object_id, p.instance)), not_found, timings
+        return sorted(poses, key=lambda p: (p.object_id, p.instance)), not_found, request.timings
 
     def search(
         self,
@@ -165,8 +171,14 @@ class SearchPolicy:
     ) -> tuple[dict[int, list[Region]], dict[str, float]]:
         """Every object's searched regions ({id: regions}: its boxes in order, or its proposals
         by rank) and the stage timings; `solve` chooses among them."""
-        timings = dict.fromkeys(SOLVE_STAGES, 0.0)
-        request = _Request(scene, max_instances, min_confidence, {}, timings, should_stop)
+        request = _Request(scene, max_instances, min_confidence, {}, dict.fromkeys(SOLVE_STAGES, 0.0), should_stop)
+        return self._search(request, scene_feats, objects, refine), request.timings
+
+    def _search(
+        self, request: _Request, scene_feats: SceneFeatures, objects: Sequence[tuple[ObjectEntry, list[Box] | None]], refine: bool
+    ) -> dict[int, list[Region]]:
+        """`search` within `request` (which keeps each object's `ObjectSearch`): the regions."""
+        scene, timings = request.scene, request.timings
         plans: list[Plan] = []
         for entry, boxes in objects:
             request.searches[entry.id] = ObjectSearch(
@@ -179,7 +191,7 @@ class SearchPolicy:
             elif scene.crop_source is not None:
                 plans.extend(self._box_plan(request, region) for region in request.regions[entry.id] if region.crop is not None)
         self._run_plans(request, plans)
-        return request.regions, timings
+        return request.regions
 
     # ------------------------------------------------------------------ round 0
 

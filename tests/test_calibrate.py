@@ -161,3 +161,23 @@ def test_calibration_under_other_search_settings_collects_its_own_samples(produc
     narrow = calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path, estimator_settings={"proposal": {"box_radius": 0.4}})
     assert len(list(tmp_path.iterdir())) == 2
     assert narrow["calibration"]["fit"]["samples"] > 0
+
+
+def test_the_outline_of_chosen_poses_alone_equals_the_outline_of_every_candidate(production, one_frame_split) -> None:
+    """Where only the reported confidence scores the outline, it is computed for the chosen
+    poses alone: the same poses, evidence and confidences as computing it for every candidate."""
+    if (
+        "outline_continuity" in production.ranking_model.feature_names
+        or "outline_continuity" not in production.confidence_model.feature_names
+    ):
+        pytest.skip("production's ranking scores the outline itself, or nothing does")
+    assert production.policy.outline_for_report and not production.policy.outline
+    every = PoseEstimator(production.bundle, production.cfg.model_copy(update={"evidence_features": "all"}))
+    sample = BopSplit(one_frame_split)[0]
+    frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
+    chosen_only, all_candidates = production.estimate(frame).poses, every.estimate(frame).poses
+    assert [p.object_id for p in chosen_only] == [p.object_id for p in all_candidates] and chosen_only
+    for a, b in zip(chosen_only, all_candidates):
+        np.testing.assert_allclose(a.R, b.R)
+        np.testing.assert_allclose(a.evidence, b.evidence)
+        assert a.confidence == pytest.approx(b.confidence)

@@ -43,6 +43,7 @@ __all__ = [
     "PoseEvidence",
     "confidence_features",
     "features_from_evidence",
+    "outline_evidence",
     "point_spacing_mm",
     "pose_evidence",
     "visible_surface_agreement",
@@ -260,9 +261,7 @@ def pose_evidence(
             )
             colour, normal = looks.colour_agreement, looks.normal_agreement
         if outline:
-            splat = _splat_size(spacing, K, float(np.median(z)))
-            normal_map = observation.normal_map if observation is not None else None
-            outline_share = outline_continuity(points_mm, R, t, depth_mm, K, tol_mm, splat, normal_map)
+            outline_share = _outline_share(points_mm, R, t, depth_mm, K, tol_mm, spacing, z, observation)
     return PoseEvidence(
         inlier_count=registration.inlier_count,
         inlier_ratio=registration.inlier_ratio,
@@ -274,6 +273,43 @@ def pose_evidence(
         normal_agreement=normal,
         outline_continuity=outline_share,
     )
+
+
+def _outline_share(
+    points_mm: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    depth_mm: np.ndarray,
+    K: np.ndarray,
+    tol_mm: float,
+    spacing_mm: float,
+    visible_z: np.ndarray,
+    observation: Observation | None,
+) -> float:
+    """``outline_continuity`` with the splat of the visible surface's depth (visible_z (V,) mm)."""
+    splat = _splat_size(spacing_mm, K, float(np.median(visible_z)))
+    normal_map = observation.normal_map if observation is not None else None
+    return outline_continuity(points_mm, R, t, depth_mm, K, tol_mm, splat, normal_map)
+
+
+def outline_evidence(
+    points_mm: np.ndarray,
+    normals: np.ndarray | None,
+    R: np.ndarray,
+    t: np.ndarray,
+    depth_mm: np.ndarray,
+    K: np.ndarray,
+    tol_mm: float,
+    spacing_mm: float,
+    observation: Observation | None = None,
+) -> float:
+    """The ``outline_continuity`` that `pose_evidence(..., outline=True)` gives the pose (R, t),
+    alone: for a pose scored without it whose reported confidence needs it. Arguments as there;
+    ``NO_EVIDENCE`` when no model point is visible."""
+    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
+    if visible is None:
+        return NO_EVIDENCE
+    return _outline_share(points_mm, np.asarray(R, np.float64), t, depth_mm, K, tol_mm, spacing_mm, visible[3], observation)
 
 
 def features_from_evidence(evidence: PoseEvidence, inlier_distance_mm: float) -> np.ndarray:
