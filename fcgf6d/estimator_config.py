@@ -15,8 +15,8 @@ __all__ = ["EstimatorConfig", "parse_estimator_settings"]
 class EstimatorConfig(BaseModel):
     """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint.
 
-    The defaults are production's (`lmo@15`, whose search is `lmo@14`'s); a checkpoint's manifest (`estimator`) narrows them
-    for that model, and the service's settings (`POSE_ESTIMATOR__*`) win over both. Until lmo@13
+    The defaults are `lmo@14`'s search (production, `lmo@16`, also sets `proposal.box_radius` 0.4 in
+    its manifest); a checkpoint's manifest (`estimator`) narrows them for that model, and the service's settings (`POSE_ESTIMATOR__*`) win over both. Until lmo@13
     the defaults were the paper's (10,000 uniform iterations, mutual matches, one hypothesis, no
     fallback): versions whose manifests left such a field unset now run with these (lmo@1-9 fall
     back, lmo@1-2 sample compatible triples, lmo@1 verifies 8 hypotheses).

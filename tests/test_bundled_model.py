@@ -241,7 +241,10 @@ def test_evaluate_cli_applies_estimator_overrides_and_refuses_bad_ones(tmp_path,
     )
     report = json.loads(out.read_text())
     tuned = ModelStore(default_root()).read_manifest(REF)["estimator"]
-    assert report["estimator"] == {**report["estimator"], **tuned, "ransac_iterations": 400, "hypotheses": 2}
+    # The effective settings: the manifest's tuned ones (nested ones such as `proposal` too) under
+    # the CLI's overrides.
+    expected = EstimatorConfig.model_validate({**tuned, "ransac_iterations": 400, "hypotheses": 2}).model_dump(mode="json")
+    assert report["estimator"] == {**report["estimator"], **expected}
     assert report["rows"][-1]["object"] == "mean" and len(report["records"]) >= 2
     # Unseen matches are a part of the wrong ones.
     assert all(0.0 <= r["unseen_share"] <= 1.0 - r["inlier_ratio"] + 1e-9 for r in report["records"])

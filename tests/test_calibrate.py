@@ -158,7 +158,8 @@ def test_calibration_under_other_search_settings_collects_its_own_samples(produc
     cached apart from the checkpoint's own search (the cache is keyed by the settings too)."""
     bundle = production.bundle
     calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path)
-    narrow = calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path, estimator_settings={"proposal": {"box_radius": 0.4}})
+    other = {"hypotheses": production.cfg.hypotheses + 1}  # any search other than production's
+    narrow = calibrate(bundle, [one_frame_split], seed=5, cache=tmp_path, estimator_settings=other)
     assert len(list(tmp_path.iterdir())) == 2
     assert narrow["calibration"]["fit"]["samples"] > 0
 
