@@ -53,8 +53,10 @@ INTENDED_USE = """\
   (`--seed 2000`) with absent-object poses as negatives (since lmo@4); since lmo@13 also on
   appearance (colour and normal agreement), fitted on true, jittered, confused and background
   boxes and box-free requests over two renderers (seeds 2000, 2001), and checked on real frames
-  with no LM-O object (`data/real_ycbv`). `threshold` is the operating point the service uses for
-  `confidence` filtering, fallback crops and the proposal search.
+  with no LM-O object (`data/real_ycbv`); since lmo@15 also on the outline. `threshold` is the
+  operating point of the reported `confidence`. Since lmo@15 the confidence the calibration's poses
+  were chosen by is kept as the section's `ranking`: it ranks candidates and drives fallback crops
+  and the proposal search (with its own threshold), so recalibrating does not change the poses.
 """
 
 
