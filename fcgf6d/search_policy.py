@@ -16,13 +16,13 @@ plans asked for and puts them through the scene network in ONE batched pass:
 
 Every search matches, registers and verifies as `ObjectSearch.best` does. A region keeps its most
 confident pose (`more_confident`); each object's answer is chosen from its regions' poses by
-`choose_instances`. The cut and the network share of a round's crops count in their stage; the
+`fcgf6d.instances.choose_instances` (re-scored by `rescored` where the reported confidence is not the
+ranking one). The cut and the network share of a round's crops count in their stage; the
 searches in "registration" (and "refine").
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -45,11 +45,12 @@ from fcgf6d.frames import (
     SceneFeatures,
     points_in_boxes,
 )
+from fcgf6d.instances import accepts, choose_instances, rescored
 from fcgf6d.proposals import proposal_box
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search import CloudFeatures, ObjectSearch, more_confident, pose_result
 
-__all__ = ["Region", "SearchPolicy", "accepts", "choose_instances", "rescored"]
+__all__ = ["Region", "SearchPolicy"]
 
 Box = tuple[float, float, float, float]
 
@@ -359,39 +360,6 @@ def _advance(plan: Plan, poses: list[PoseResult | None] | None) -> list[_CropReq
     except StopIteration:
         return []
     return wanted
-
-
-def accepts(confidence: float, found_before: int, min_confidence: float, instance_threshold: float) -> bool:
-    """The acceptance rule of every instance: at least `min_confidence`, and for second and later
-    instances of an object (`found_before` > 0) also the calibrated threshold."""
-    return confidence >= min_confidence and (found_before == 0 or confidence >= instance_threshold)
-
-
-def choose_instances(
-    entry: ObjectEntry, candidates: Sequence[PoseResult | None], max_instances: int, min_confidence: float, instance_threshold: float
-) -> list[PoseResult]:
-    """Up to `max_instances` of one object's candidates (None: a region without a pose), most
-    confident first: each at least half a diameter from those kept (else it is the same instance
-    found twice), the first at least `min_confidence`, later ones also at least `instance_threshold`."""
-    chosen: list[PoseResult] = []
-    for pose in sorted((p for p in candidates if p is not None), key=lambda p: -p.confidence):
-        if len(chosen) == max_instances or not accepts(pose.confidence, len(chosen), min_confidence, instance_threshold):
-            break
-        if any(np.linalg.norm(pose.t - kept.t) < 0.5 * entry.diameter_mm for kept in chosen):
-            continue
-        chosen.append(dataclasses.replace(pose, instance=len(chosen)))
-    return chosen
-
-
-def rescored(chosen: Sequence[PoseResult], model: ConfidenceModel, threshold: float, min_confidence: float) -> list[PoseResult]:
-    """The chosen instances (in the ranking's order) with `model`'s confidence on their evidence,
-    those that pass the acceptance rule (`accepts`) on it, renumbered."""
-    kept: list[PoseResult] = []
-    for pose in chosen:
-        confidence = float(model(pose.evidence))
-        if accepts(confidence, len(kept), min_confidence, threshold):
-            kept.append(dataclasses.replace(pose, instance=len(kept), confidence=confidence))
-    return kept
 
 
 def _points_near(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:

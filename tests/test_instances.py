@@ -1,4 +1,4 @@
-"""The instance rule of the search policy, on hand-made poses (no network)."""
+"""The instance rules (fcgf6d.instances), on hand-made poses (no network)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from fcgf6d.frames import PoseResult
 from fcgf6d.registration import FEATURE_NAMES, ConfidenceModel
-from fcgf6d.search_policy import accepts, rescored
+from fcgf6d.instances import accepts, rescored
 
 pytestmark = pytest.mark.unit
 
