@@ -157,7 +157,7 @@ def sphere_box(centre_mm: np.ndarray, radius_mm: float, K: np.ndarray, size: tup
 
 
 def proposal_box(
-    centre_mm: np.ndarray, diameter_mm: float, K: np.ndarray, size: tuple[int, int], radius: float = 0.6
+    centre_mm: np.ndarray, diameter_mm: float, K: np.ndarray, size: tuple[int, int], radius: float
 ) -> tuple[float, float, float, float]:
     """The pixel box of a proposal at `centre_mm` for an object of `diameter_mm`: its sphere of
     `radius` diameters (`ProposalConfig.box_radius`: the object's half-diameter and a margin),

@@ -60,7 +60,7 @@ class ObjectSearch:
         self.obj_normals = entry.normals.cpu().numpy().astype(np.float64)
         self.obj_colors = entry.colors.cpu().numpy().astype(np.float64)
         self.spacing_mm = point_spacing_mm(self.obj_points)  # once per object, not once per scored pose
-        self.outline = outline  # the outline evidence (about 0.5 ms per scored pose) only where it is used
+        self.outline = outline  # the outline evidence (0.5-1.5 ms per scored pose) only where it is used
         lo, hi = self.obj_points.min(0), self.obj_points.max(0)
         self.box_centre_mm = 0.5 * (lo + hi)  # where training centred its crops, in model coordinates
         voxel = bundle.preprocess.voxel_mm

@@ -124,7 +124,7 @@ class SearchPolicy:
     ) -> None:
         self.bundle, self.cfg, self.confidence_model = bundle, cfg, confidence_model
         self.cloud_features, self.instance_threshold, self.reported = cloud_features, instance_threshold, reported
-        # The outline evidence costs about 1 ms per scored pose: computed for every candidate only
+        # The outline evidence costs 0.5-1.5 ms per scored pose: computed for every candidate only
         # where it ranks them (or everything is collected); for the chosen poses alone where only
         # the reported confidence scores it.
         self.outline = cfg.evidence_features == "all" or "outline_continuity" in confidence_model.feature_names

@@ -225,8 +225,7 @@ def _random_boxes(rng: np.random.Generator, size: tuple[int, int], count: int) -
     h, w = size
     boxes = []
     for _ in range(count):
-        bw, bh = rng.uniform(40, min(200, w), 2) if w > 40 and h > 40 else (w, h)
-        bh = min(bh, h)
+        bw, bh = rng.uniform(40, [min(200, w), min(200, h)]) if w > 40 and h > 40 else (w, h)
         boxes.append((float(rng.uniform(0, w - bw)), float(rng.uniform(0, h - bh)), float(bw), float(bh)))
     return boxes
 
