@@ -17,8 +17,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
+import os
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -76,6 +79,31 @@ class _Job:
         return self.future.done() or self.cancel.is_set()
 
 
+def lower_thread_priority(nice: int) -> None:
+    """Raise the calling thread's nice value by `nice` (Linux schedules threads apart; threads it
+    starts later, such as its OpenMP team, inherit it). Elsewhere, or when refused, a no-op."""
+    if nice <= 0 or not sys.platform.startswith("linux"):  # elsewhere PRIO_PROCESS names the process
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError as exc:  # e.g. a sandbox without the syscall: serve at the same priority
+        log.warning("could not lower the compute threads' priority: %s", exc)
+
+
+def freeze_heap(collect: bool) -> int:
+    """Take every object alive now out of the cyclic garbage collector's reach (`gc.freeze`) and
+    return how many are frozen. torch, Open3D, the app and the model are millions of objects that
+    each full collection would otherwise traverse while holding the GIL: 30-160 ms pauses of every
+    thread, the event loop's refusals included (docs/service.md). `collect` first frees what is
+    garbage already (once, at start: a collection is such a pause). Frozen objects are still freed
+    by reference counting, as an old model is after a reload; only cycles among them stay."""
+    if collect:
+        gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 class Engine:
     """Admission, batching and the served model. Create it with the app; call `start()` from the
     running event loop (the lifespan) and `stop()` at shutdown."""
@@ -90,8 +118,9 @@ class Engine:
         self._queue: asyncio.Queue[_Job] | None = None
         self._worker: asyncio.Task[None] | None = None
         self._solving: set[asyncio.Task[None]] = set()
-        self.cpu_pool = ThreadPoolExecutor(settings.solve_workers, thread_name_prefix="pose-cpu")
-        self.device_pool = ThreadPoolExecutor(1, thread_name_prefix="pose-device")
+        nice = (settings.compute_nice,)
+        self.cpu_pool = ThreadPoolExecutor(settings.solve_workers, "pose-cpu", lower_thread_priority, nice)
+        self.device_pool = ThreadPoolExecutor(1, "pose-device", lower_thread_priority, nice)
         self.not_ready_reason = "the model is loading"
 
     # ------------------------------------------------------------------ model
@@ -108,6 +137,8 @@ class Engine:
         self.metrics.set_model(model.name, model.version, previous)
         for entry in model.bundle.objects.values():  # every object's series exists from the start
             self.metrics.estimates.labels(object=entry.name)
+        if self.settings.gc_freeze:
+            freeze_heap(collect=old is None)
         return old
 
     def require_model(self) -> LoadedModel:

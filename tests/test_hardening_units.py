@@ -1,9 +1,13 @@
 """Issue 21 fixes below HTTP: object references, voxel keys, the admin token, dangling aliases,
-the solve's cancellation and the request cost budget (real objects, no mocks)."""
+the solve's cancellation, the request cost budget and the compute threads' priority (real objects, no mocks)."""
 
 from __future__ import annotations
 
+import gc
 import json
+import os
+import sys
+import threading
 
 import numpy as np
 import pytest
@@ -157,3 +161,40 @@ def test_retry_after_follows_the_queue():
         engine._admitted = 0
         engine.cpu_pool.shutdown()
         engine.device_pool.shutdown()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+def test_compute_threads_run_below_the_event_loop():
+    from service.engine import Engine
+    from service.metrics import ServiceMetrics
+
+    def own_nice() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    base = own_nice()
+    if base >= 19:
+        pytest.skip("this process already runs at the lowest priority")
+    engine = Engine(Settings(solve_workers=1, compute_nice=5), ServiceMetrics())
+    level = Engine(Settings(solve_workers=1, compute_nice=0), ServiceMetrics())
+    try:
+        assert engine.cpu_pool.submit(own_nice).result() == min(19, base + 5)
+        assert engine.device_pool.submit(own_nice).result() == min(19, base + 5)
+        assert level.cpu_pool.submit(own_nice).result() == base
+        assert own_nice() == base  # the caller (the event loop's thread) keeps its priority
+    finally:
+        for pool in (engine.cpu_pool, engine.device_pool, level.cpu_pool, level.device_pool):
+            pool.shutdown()
+
+
+def test_freeze_heap_takes_the_live_objects_out_of_the_collectors_reach():
+    from service.engine import freeze_heap
+
+    before = gc.get_freeze_count()
+    kept = [[i] for i in range(20_000)]  # lists: always tracked by the collector
+    try:
+        frozen = freeze_heap(collect=True)
+        assert frozen == gc.get_freeze_count() >= before + len(kept)
+        assert sum(gc.get_count()) < 1_000  # the young generations were emptied into the frozen one
+    finally:
+        gc.unfreeze()  # other tests start from an unfrozen heap
+    assert gc.get_freeze_count() == 0
