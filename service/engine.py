@@ -93,9 +93,9 @@ def lower_thread_priority(nice: int) -> None:
 
 def freeze_heap(collect: bool) -> int:
     """Take every object alive now out of the cyclic garbage collector's reach (`gc.freeze`) and
-    return how many are frozen. torch, Open3D, the app and the model are millions of objects that
-    each full collection would otherwise traverse while holding the GIL: 30-160 ms pauses of every
-    thread, the event loop's refusals included (docs/service.md). `collect` first frees what is
+    return how many are frozen. torch, Open3D, the app and the model are about 250,000 tracked
+    objects that each full collection would otherwise traverse while holding the GIL: 20-160 ms
+    pauses of every thread, the event loop's refusals included (docs/service.md). `collect` first frees what is
     garbage already (once, at start: a collection is such a pause). Frozen objects are still freed
     by reference counting, as an old model is after a reload; only cycles among them stay."""
     if collect:
@@ -118,6 +118,7 @@ class Engine:
         self._queue: asyncio.Queue[_Job] | None = None
         self._worker: asyncio.Task[None] | None = None
         self._solving: set[asyncio.Task[None]] = set()
+        self._refreeze: asyncio.TimerHandle | None = None  # the heap's next freeze after a reload
         nice = (settings.compute_nice,)
         self.cpu_pool = ThreadPoolExecutor(settings.solve_workers, "pose-cpu", lower_thread_priority, nice)
         self.device_pool = ThreadPoolExecutor(1, "pose-device", lower_thread_priority, nice)
@@ -138,8 +139,25 @@ class Engine:
         for entry in model.bundle.objects.values():  # every object's series exists from the start
             self.metrics.estimates.labels(object=entry.name)
         if self.settings.gc_freeze:
-            freeze_heap(collect=old is None)
+            self._freeze_after_swap(first=old is None)
         return old
+
+    def _freeze_after_swap(self, first: bool) -> None:
+        """Freeze the heap at the first load. At a reload the old model was frozen with the rest,
+        and frozen cycles are never collected (the estimator and its search policy form one): the
+        heap is unfrozen now and frozen again once every request that could still hold the old
+        model has finished (`request_timeout_s`), after one collection that frees it."""
+        if first:
+            freeze_heap(collect=True)
+            return
+        gc.unfreeze()
+        if self._refreeze is not None:
+            self._refreeze.cancel()
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # swapped outside the service's loop (a script): collect as usual
+            return
+        self._refreeze = loop.call_later(self.settings.request_timeout_s + 1.0, freeze_heap, True)
 
     def require_model(self) -> LoadedModel:
         """The served model, or 503 not_ready (with Retry-After) when none is loaded yet."""
@@ -256,6 +274,8 @@ class Engine:
 
     async def stop(self) -> None:
         """Stop the batcher, fail what is still queued (503), wait for solves, free the threads."""
+        if self._refreeze is not None:
+            self._refreeze.cancel()
         if self._worker is not None:
             self._worker.cancel()
             with contextlib.suppress(asyncio.CancelledError):

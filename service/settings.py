@@ -73,11 +73,12 @@ class Settings(BaseSettings):
     # Torch runs in the device thread and in every solve thread, each with its own OpenMP team: a
     # box-free request took 8-9 s through HTTP on 2 cores with torch's default, 4-5 s with 1 (docs/service.md).
     cpu_threads: int | None = Field(1, ge=1, description="torch intra-op threads, process-wide (unset: torch's choice)")
-    # The event loop that accepts, parses and refuses requests shares the cores with the compute
-    # threads; a higher nice value for those (Linux: per thread) lets it run first (docs/service.md).
+    # Full garbage collections pause every thread, the event loop too (docs/service.md).
     gc_freeze: bool = Field(
         True, description="freeze the objects alive once a model is served, so that garbage collections skip them (gc.freeze)"
     )
+    # The event loop that accepts, parses and refuses requests shares the cores with the compute
+    # threads; a higher nice value for those (Linux: per thread) lets it run first (docs/service.md).
     compute_nice: int = Field(
         10, ge=0, le=19, description="nice value added to the decode / solve / network threads (0: as the event loop)"
     )

@@ -198,3 +198,40 @@ def test_freeze_heap_takes_the_live_objects_out_of_the_collectors_reach():
     finally:
         gc.unfreeze()  # other tests start from an unfrozen heap
     assert gc.get_freeze_count() == 0
+
+
+def test_a_reload_unfreezes_the_heap_and_freezes_it_again_without_the_old_model():
+    """The first model is frozen with the heap; after a swap it must still be freed (its estimator
+    and search policy form a cycle that a frozen heap would keep forever)."""
+    import asyncio
+    import weakref
+
+    import torch
+
+    from model_store import default_root
+    from service.engine import Engine
+    from service.loader import load_model
+    from service.metrics import ServiceMetrics
+
+    store = ModelStore(default_root())
+    settings = Settings(request_timeout_s=0.05, compute_nice=0)
+    resolved = resolve_served(store, settings.model, True)[0]
+
+    async def reload_twice() -> None:
+        engine = Engine(settings, ServiceMetrics())
+        try:
+            first = load_model(store, resolved, settings.model, torch.device("cpu"), settings.estimator, warmup=False)
+            engine.swap(first)
+            assert gc.get_freeze_count() > 0
+            old_estimator = weakref.ref(first.estimator)
+            del first
+            engine.swap(load_model(store, resolved, settings.model, torch.device("cpu"), settings.estimator, warmup=False))
+            assert gc.get_freeze_count() == 0  # unfrozen at once: the old model is collectable
+            await asyncio.sleep(settings.request_timeout_s + 1.3)  # the refreeze: request_timeout_s + 1 s later
+            assert gc.get_freeze_count() > 0
+            assert old_estimator() is None  # collected before the heap was frozen again
+        finally:
+            await engine.stop()
+            gc.unfreeze()
+
+    asyncio.run(reload_twice())
