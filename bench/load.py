@@ -3,7 +3,9 @@
 Starts `python -m service` on a free local port (or targets --url, which must be on 127.0.0.1),
 then for each concurrency level runs N clients (threads, spread over --client-processes processes)
 sending POST /estimate in a loop for T seconds. Reports requests/s, p50/p95/p99 latency, errors by status and the peak RSS of the
-server process (sampled every 50 ms; needs the process: started here, or --pid).
+server process (sampled every 50 ms; needs the process: started here, or --pid), and from the
+server's `pose_event_loop_lag_seconds` the level's event-loop wake-ups more than 50 ms late
+(`loop_stalls`) and the bucket bound that holds the latest one (`loop_lag_max_ms`).
 
     python bench/load.py --concurrency 1,4,8 --seconds 10                # starts a server
     python bench/load.py --url http://127.0.0.1:8000 --pid 1234 --json out.json
@@ -170,6 +172,33 @@ def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_
     }
 
 
+def loop_lag_buckets(url: str) -> dict[float, float]:
+    """{upper bound s: cumulative count} of the server's `pose_event_loop_lag_seconds` (empty for
+    a server without it)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = httpx.get(f"{url}/metrics", timeout=10).text
+    return {
+        float(sample.labels["le"]): sample.value
+        for family in text_string_to_metric_families(text)
+        if family.name == "pose_event_loop_lag_seconds"
+        for sample in family.samples
+        if sample.name.endswith("_bucket")
+    }
+
+
+def loop_lag_summary(before: dict[float, float], after: dict[float, float], stall_s: float = 0.05) -> dict[str, float]:
+    """The level's event-loop wake-ups later than `stall_s`, and the smallest bucket bound (ms)
+    that holds every wake-up of the level (nan without the metric)."""
+    if not after:
+        return {"loop_stalls": float("nan"), "loop_lag_max_ms": float("nan")}
+    delta = {le: after[le] - before.get(le, 0.0) for le in sorted(after)}
+    total = delta[math.inf]
+    over = total - max((n for le, n in delta.items() if le <= stall_s), default=0.0)
+    bound = next((le for le, n in delta.items() if n >= total), math.inf)
+    return {"loop_stalls": over, "loop_lag_max_ms": bound * 1e3}
+
+
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -237,8 +266,10 @@ def main(argv: list[str] | None = None) -> int:
         for clients in (int(v) for v in args.concurrency.split(",")):
             sampler = RssSampler(pid)
             sampler.start()
+            lag_before = loop_lag_buckets(url)
             row = run_level(url, parts, clients, args.seconds, args.honour_retry_after, args.client_processes)
             row["peak_rss_mb"] = sampler.stop() / 2**20 if pid else float("nan")
+            row.update(loop_lag_summary(lag_before, loop_lag_buckets(url)))
             statuses = row.pop("statuses")
             rows.append(row)
             params = {
@@ -251,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
                 "honour_retry_after": args.honour_retry_after,
                 "client_processes": args.client_processes,
             }
-            for metric in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "p50_503_ms", "p99_503_ms", "max_503_ms", "peak_rss_mb"):
+            metrics = ("rps", "p50_ms", "p95_ms", "p99_ms", "errors", "p50_503_ms", "p99_503_ms", "max_503_ms", "peak_rss_mb")
+            for metric in (*metrics, "loop_stalls", "loop_lag_max_ms"):
                 if math.isfinite(row[metric]):  # no peak RSS for a --url server without --pid
                     records.append(record("load", params, metric, row[metric]))
             print(f"{clients} clients: {row['rps']:.2f} req/s, statuses {statuses}", file=sys.stderr)

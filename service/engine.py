@@ -46,6 +46,7 @@ log = logging.getLogger("service.engine")
 T = TypeVar("T")
 MIN_SCENE_POINTS = 3  # a rigid pose needs three points
 SERVICE_TIME_ALPHA = 0.2  # weight of the newest request in the moving average behind Retry-After
+LOOP_PROBE_S = 0.1  # the event-loop lag probe's sleep (10 wake-ups a second)
 
 
 @dataclass
@@ -119,6 +120,7 @@ class Engine:
         self._worker: asyncio.Task[None] | None = None
         self._solving: set[asyncio.Task[None]] = set()
         self._refreeze: asyncio.TimerHandle | None = None  # the heap's next freeze after a reload
+        self._lag_probe: asyncio.Task[None] | None = None
         nice = (settings.compute_nice,)
         self.cpu_pool = ThreadPoolExecutor(settings.solve_workers, "pose-cpu", lower_thread_priority, nice)
         self.device_pool = ThreadPoolExecutor(1, "pose-device", lower_thread_priority, nice)
@@ -267,15 +269,29 @@ class Engine:
         return await job.future
 
     def start(self) -> None:
-        """Start the batcher (call from the running event loop)."""
+        """Start the batcher and the event-loop lag probe (call from the running event loop)."""
         if self._worker is None:
             self._queue = asyncio.Queue(maxsize=self.settings.queue_size)
             self._worker = asyncio.create_task(self._batcher(), name="pose-batcher")
+            self._lag_probe = asyncio.create_task(self._probe_loop_lag(), name="pose-loop-lag")
+
+    async def _probe_loop_lag(self) -> None:
+        """Observe how late the loop wakes from a `LOOP_PROBE_S` sleep: the time every request
+        that arrived meanwhile waited before the loop could accept, parse or refuse it."""
+        while True:
+            start = time.perf_counter()
+            await asyncio.sleep(LOOP_PROBE_S)
+            self.metrics.loop_lag.observe(max(0.0, time.perf_counter() - start - LOOP_PROBE_S))
 
     async def stop(self) -> None:
         """Stop the batcher, fail what is still queued (503), wait for solves, free the threads."""
         if self._refreeze is not None:
             self._refreeze.cancel()
+        if self._lag_probe is not None:
+            self._lag_probe.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._lag_probe
+            self._lag_probe = None
         if self._worker is not None:
             self._worker.cancel()
             with contextlib.suppress(asyncio.CancelledError):

@@ -57,6 +57,12 @@ class ServiceMetrics:
         )
         self.rejected = Counter("pose_rejected_requests_total", "Estimate requests refused with 503", ["reason"], registry=reg)
         self.ready = Gauge("pose_ready", "1 when a model is loaded and warmed up", registry=reg)
+        self.loop_lag = Histogram(
+            "pose_event_loop_lag_seconds",
+            "How late the event loop ran a timer it set (a stall delays every accept, parse and refusal)",
+            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5),
+            registry=reg,
+        )
         self.model_load_seconds = Histogram(
             "pose_model_load_seconds",
             "Resolve + verify + load + warm-up time of a model version",

@@ -254,6 +254,8 @@ def test_load_bench_against_a_server_it_starts(tmp_path: Path) -> None:
     values = {r["metric"]: r["value"] for r in records}
     assert values["errors"] == 0 and values["rps"] > 0 and values["p99_ms"] >= values["p50_ms"] > 0
     assert values["peak_rss_mb"] > 100  # the server's model and torch, sampled by pid
+    # The server's event-loop probe, read from /metrics (missing keys: the server did not export it).
+    assert values["loop_stalls"] >= 0 and values["loop_lag_max_ms"] >= 1.0  # 1 ms: the smallest bucket
     assert records[0]["params"]["clients"] == 1 and records[0]["params"]["model"].startswith("lmo@")
     # Two clients in two processes: both levels measured, each request counted once.
     assert {r["params"]["clients"] for r in records} == {1, 2} and {r["params"]["client_processes"] for r in records} == {2}

@@ -235,3 +235,32 @@ def test_a_reload_unfreezes_the_heap_and_freezes_it_again_without_the_old_model(
             gc.unfreeze()
 
     asyncio.run(reload_twice())
+
+
+def test_the_event_loop_lag_probe_sees_a_stall():
+    import asyncio
+    import time
+
+    from service.engine import Engine
+    from service.metrics import ServiceMetrics
+
+    metrics = ServiceMetrics()
+
+    async def stall() -> None:
+        engine = Engine(Settings(compute_nice=0), metrics)
+        engine.start()
+        try:
+            await asyncio.sleep(0.35)  # a few quiet probes
+            time.sleep(0.3)  # blocks the loop, as a GIL-holding thread or a collection would
+            await asyncio.sleep(0.25)
+        finally:
+            await engine.stop()
+
+    asyncio.run(stall())
+    count = metrics.registry.get_sample_value("pose_event_loop_lag_seconds_count")
+    under_150ms = metrics.registry.get_sample_value("pose_event_loop_lag_seconds_bucket", {"le": "0.15"})
+    assert count is not None and under_150ms is not None
+    assert count >= 4
+    assert count - under_150ms >= 1  # the stalled wake-up, 0.2-0.3 s late
+    assert under_150ms >= 1  # the quiet ones (a busy machine may delay one of those too)
+    assert metrics.registry.get_sample_value("pose_event_loop_lag_seconds_bucket", {"le": "0.5"}) == count
