@@ -193,7 +193,8 @@ def test_freeze_heap_takes_the_live_objects_out_of_the_collectors_reach():
     kept = [[i] for i in range(20_000)]  # lists: always tracked by the collector
     try:
         frozen = freeze_heap(collect=True)
-        assert frozen == gc.get_freeze_count() >= before + len(kept)
+        # (other threads of the suite may free frozen objects meanwhile: the count only shrinks)
+        assert frozen >= before + len(kept) and gc.get_freeze_count() >= len(kept)
         assert sum(gc.get_count()) < 1_000  # the young generations were emptied into the frozen one
     finally:
         gc.unfreeze()  # other tests start from an unfrozen heap
