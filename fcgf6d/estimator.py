@@ -15,7 +15,7 @@ import torch
 
 from fcgf6d.bundle import ModelBundle
 from fcgf6d.crops import crops_of, cut_crop
-from fcgf6d.estimator_config import EstimatorConfig
+from fcgf6d.estimator_config import EstimatorConfig, merge_settings
 from fcgf6d.features import compute_features
 from fcgf6d.frames import (
     Detection,
@@ -53,10 +53,10 @@ class PoseEstimator:
     def __init__(self, bundle: ModelBundle, cfg: EstimatorConfig | None = None) -> None:
         self.bundle = bundle
         # A checkpoint may record the run-time settings tuned for it (manifest "estimator", chosen
-        # on its calibration split); fields the caller set explicitly win over them.
+        # on its calibration split); fields the caller set explicitly win over them, one by one.
         tuned = bundle.manifest.get("estimator") or {}
         explicit = cfg.model_dump(exclude_unset=True) if cfg is not None else {}
-        self.cfg = EstimatorConfig.model_validate({**tuned, **explicit})
+        self.cfg = EstimatorConfig.model_validate(merge_settings(tuned, explicit))
         # The calibrated confidence model is part of the checkpoint (fitted on held-out renders at
         # publish time); older or uncalibrated checkpoints fall back to the default weights.
         calibrated = bundle.manifest.get("confidence")

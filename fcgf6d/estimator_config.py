@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from fcgf6d.proposals import ProposalConfig
 
-__all__ = ["EstimatorConfig", "parse_estimator_settings"]
+__all__ = ["EstimatorConfig", "merge_settings", "parse_estimator_settings"]
 
 
 class EstimatorConfig(BaseModel):
@@ -98,6 +98,18 @@ class EstimatorConfig(BaseModel):
         if bad:
             raise ValueError(f"fallback_depth_bands must be (lo, hi) quantiles with lo < hi, got {bad}")
         return self
+
+
+def merge_settings(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """`base` with `extra` laid over it, nested sections field by field (``{"proposal":
+    {"chroma_bins": 24}}`` keeps the other proposal fields of `base`)."""
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge_settings(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def parse_estimator_settings(text: str) -> dict[str, Any]:

@@ -463,3 +463,16 @@ def test_proposal_recentre_adds_one_crop_per_doubtful_proposal_and_never_lowers_
     # Every searched proposal with a pose (rank 0 included) asked for one re-centred crop.
     assert crops[True] == crops[False] + searched, crops
     assert all(best[True][oid] >= best[False][oid] for oid in asked), best
+
+
+def test_a_callers_nested_setting_keeps_the_checkpoints_other_tuned_fields(scene) -> None:
+    """A checkpoint tunes `proposal.box_radius`; a caller that sets another proposal field (the
+    service's POSE_ESTIMATOR__PROPOSAL__*) overrides only that field, not the whole section."""
+    import dataclasses
+
+    frame, catalogue, _ = scene
+    bundle, _ = _oracle(frame, catalogue, np.random.default_rng(0))
+    tuned = dataclasses.replace(bundle, manifest={"estimator": {"hypotheses": 4, "proposal": {"box_radius": 0.4, "chroma_bins": 16}}})
+    cfg = PoseEstimator(tuned, EstimatorConfig.model_validate({"proposal": {"chroma_bins": 24}})).cfg
+    assert (cfg.proposal.box_radius, cfg.proposal.chroma_bins, cfg.hypotheses) == (0.4, 24, 4)
+    assert PoseEstimator(tuned).cfg.proposal.chroma_bins == 16

@@ -12,6 +12,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from fcgf6d.estimator_config import merge_settings
 from fcgf6d.nets import UNetConfig
 
 __all__ = [
@@ -218,17 +219,7 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Tr
     raw = yaml.safe_load(Path(path).read_text()) or {}
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: the top level must be a mapping, got {type(raw).__name__}")
-    return TrainConfig.model_validate(_merge(raw, overrides or {}))
-
-
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in extra.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
+    return TrainConfig.model_validate(merge_settings(raw, overrides or {}))
 
 
 def config_dict(cfg: TrainConfig) -> dict[str, Any]:
