@@ -34,7 +34,6 @@ from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator  # noqa: E402
 from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from fcgf6d.proposals import is_neutral  # noqa: E402
-from fcgf6d.search import ObjectSearch  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
 from records import record, write_records  # noqa: E402
 from training.bop import BopSplit  # noqa: E402
@@ -82,10 +81,8 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
             instances = [i for i in sample.instances if i.obj_id == oid and i.visib_fract >= 0.1]
             ranks: list[tuple[float, bool]] = []
             reported: list[float] = []
-            # The reported confidence of each rank's pose, as `SearchPolicy.solve` re-scores a chosen one.
-            scorer = ObjectSearch(
-                bundle, estimator.cfg, policy.confidence_model, entry, policy.cloud_features, False, {"registration": 0.0}, False
-            )
+            # The reported confidence of each rank's pose, as `SearchPolicy.solve` reports a chosen one.
+            scorer = policy.object_search(entry, False, {"registration": 0.0})
             for region in searched:  # the object's proposals, by rank
                 pose = region.best
                 if pose is None:
@@ -95,11 +92,7 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
                 totals["crops"] += 1
                 ok = any(score_instance(0, 0, inst, entry, pose.R, pose.t, pose.confidence, 0.0, 0.0).success for inst in instances)
                 ranks.append((pose.confidence, ok))
-                if policy.reported is None:
-                    reported.append(pose.confidence)
-                else:
-                    scored = scorer.with_outline(scene, pose) if policy.outline_for_report else pose
-                    reported.append(float(policy.reported[0](scored.evidence)))
+                reported.append(policy.report(scorer, scene, [pose], 0.0)[0].confidence)
             scores = [float(p.score) for p in (scene.proposals or {}).get(oid, [])][: len(ranks)]
             traces.append(Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks, scores, reported))
     return traces, totals

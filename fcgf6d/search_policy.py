@@ -151,14 +151,23 @@ class SearchPolicy:
         for entry, _ in objects:
             candidates = [p for r in regions[entry.id] for p in (r.best, *r.extra)]
             chosen = choose_instances(entry, candidates, max_instances, search_floor, self.instance_threshold)
-            if self.outline_for_report:
-                chosen = [request.searches[entry.id].with_outline(scene, p) for p in chosen]
-            if self.reported is not None:
-                chosen = rescored(chosen, *self.reported, min_confidence)
+            chosen = self.report(request.searches[entry.id], scene, chosen, min_confidence)
             poses.extend(chosen)
             if not chosen:
                 not_found.append(entry.id)
         return sorted(poses, key=lambda p: (p.object_id, p.instance)), not_found, request.timings
+
+    def report(self, search: ObjectSearch, scene: PreparedScene, chosen: list[PoseResult], min_confidence: float) -> list[PoseResult]:
+        """The chosen poses of `search`'s object as the caller gets them: with the reported
+        confidence when it is not the ranking one (its outline computed first where only it
+        scores one), and those that pass `min_confidence` and the instance rule on it."""
+        if self.outline_for_report:
+            chosen = [search.with_outline(scene, p) for p in chosen]
+        return rescored(chosen, *self.reported, min_confidence) if self.reported is not None else chosen
+
+    def object_search(self, entry: ObjectEntry, refine: bool, timings: dict[str, float]) -> ObjectSearch:
+        """The search of one object under this policy's settings and ranking confidence."""
+        return ObjectSearch(self.bundle, self.cfg, self.confidence_model, entry, self.cloud_features, refine, timings, self.outline)
 
     def search(
         self,
@@ -182,9 +191,7 @@ class SearchPolicy:
         scene, timings = request.scene, request.timings
         plans: list[Plan] = []
         for entry, boxes in objects:
-            request.searches[entry.id] = ObjectSearch(
-                self.bundle, self.cfg, self.confidence_model, entry, self.cloud_features, refine, timings, self.outline
-            )
+            request.searches[entry.id] = self.object_search(entry, refine, timings)
             proposals = scene.proposals.get(entry.id) if scene.proposals is not None and boxes is None else None
             request.regions[entry.id] = self._first_regions(request, entry, boxes, scene_feats, proposals)
             if proposals is not None:

@@ -258,6 +258,11 @@ def real_negative_report(
     return {"split": str(split), **{kind: summary(values) for kind, values in scores.items()}}
 
 
+def _estimator(bundle: ModelBundle, settings: dict[str, Any] | None) -> PoseEstimator:
+    """The bundle's estimator with `settings` (validated `EstimatorConfig` fields) over its tuned ones."""
+    return PoseEstimator(bundle, EstimatorConfig.model_validate(settings) if settings else None)
+
+
 def calibrate(
     bundle: ModelBundle,
     splits: list[str | Path],
@@ -283,8 +288,7 @@ def calibrate(
     lie over the checkpoint's tuned ones, to calibrate under the search a version will publish."""
     if ranking not in ("kept", "fitted"):
         raise ValueError(f"ranking must be 'kept' or 'fitted', got {ranking!r}")
-    cfg = EstimatorConfig.model_validate(estimator_settings) if estimator_settings else None
-    estimator = PoseEstimator(bundle, cfg)
+    estimator = _estimator(bundle, estimator_settings)
     fit_samples = [s for i, split in enumerate(splits) for s in cached_samples(estimator, split, seed + i, max_frames, cache)]
     labels = np.array([s.right for s in fit_samples], bool)
     if not 0 < labels.sum() < len(labels):
@@ -305,7 +309,7 @@ def calibrate(
     if ranking == "kept":
         section["ranking"] = {"model": estimator.ranking_model.model_dump(mode="json"), "threshold": estimator.ranking_threshold}
     # The new confidence in the searches that follow (the caller's bundle keeps its own).
-    scored = PoseEstimator(bundle.with_confidence(section), cfg)
+    scored = _estimator(bundle.with_confidence(section), estimator_settings)
     if eval_split is not None:
         held_out = cached_samples(scored, eval_split, seed + 1000, eval_max_frames, None)
         report["held_out"] = {"split": str(eval_split), **score_samples(model, held_out)}
@@ -349,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.collect_only:
         if args.cache is None:
             parser.error("--collect-only needs --cache")
-        estimator = PoseEstimator(bundle, EstimatorConfig.model_validate(settings) if settings else None)
+        estimator = _estimator(bundle, settings)
         for i, split in enumerate(args.split):
             print(f"{split}: {len(cached_samples(estimator, split, args.seed + i, args.max_frames, args.cache))} samples")
         return 0
