@@ -90,6 +90,13 @@ class EstimatorConfig(BaseModel):
     # centred its crops on the object: with this, a proposal whose pose is still below
     # `proposal_stop_confidence` gets one more crop centred on the posed model (in "proposal_crops").
     proposal_recentre: bool = False
+    # Scene exclusion among the objects searched without boxes (`fcgf6d.exclusion`): two objects'
+    # chosen poses may not claim more than this share of the smaller one's depth-agreeing surface
+    # when one of them reaches `proposal_exclusion_confidence` (ranking confidence); the loser
+    # takes its next candidate and a pose excluded does not stop its object's search. None: off
+    # (every object on its own, as until lmo@17).
+    proposal_exclusion_share: float | None = Field(None, gt=0, le=1)
+    proposal_exclusion_confidence: float = Field(0.7, ge=0, le=1)
     proposal: ProposalConfig = ProposalConfig()
     seed: int = 0
 

@@ -15,9 +15,11 @@ plans asked for and puts them through the scene network in ONE batched pass:
   ("fallback").
 
 Every search matches, registers and verifies as `ObjectSearch.best` does. A region keeps its most
-confident pose (`more_confident`); each object's answer is chosen from its regions' poses by
-`fcgf6d.instances.choose_instances` (re-scored by `rescored` where the reported confidence is not the
-ranking one). The cut and the network share of a round's crops count in their stage; the
+confident pose (`more_confident`); with `proposal_exclusion_share`, after every round the poses of
+the objects searched without boxes are checked against each other (`fcgf6d.exclusion`): an excluded
+pose neither settles its object nor is chosen. Each object's answer is chosen from its regions'
+poses by `fcgf6d.instances.choose_instances` (re-scored by `rescored` where the reported confidence
+is not the ranking one). The cut and the network share of a round's crops count in their stage; the
 searches in "registration" (and "refine").
 """
 
@@ -35,6 +37,7 @@ from scipy.spatial import cKDTree
 from fcgf6d.bundle import ModelBundle, ObjectEntry
 from fcgf6d.crops import crops_of, cut_crop, fallback_centres, in_box_region
 from fcgf6d.estimator_config import EstimatorConfig
+from fcgf6d.exclusion import excluded_candidates, support_cells
 from fcgf6d.frames import (
     SOLVE_STAGES,
     Cancelled,
@@ -71,12 +74,14 @@ class Region:
 
 @dataclass
 class _CropRequest:
-    """A crop a plan asks for: of the object's `bbox` around `centre_mm`, counted in `stage`."""
+    """A crop a plan asks for: of the object's `bbox` around `centre_mm`, counted in `stage`;
+    its pose is offered to `region`."""
 
     entry: ObjectEntry
     bbox: Box
     centre_mm: np.ndarray
     stage: str
+    region: Region
 
 
 # A region's plan: yields the crops it wants next, receives each one's pose (None: no pose).
@@ -94,6 +99,9 @@ class _Request:
     timings: dict[str, float]
     should_stop: Callable[[], bool] | None
     regions: dict[int, list[Region]] = field(default_factory=dict)
+    proposal_objects: list[int] = field(default_factory=list)  # searched without boxes
+    excluded: set[int] = field(default_factory=set)  # id() of poses scene exclusion removed
+    supports: dict[int, np.ndarray] = field(default_factory=dict)  # id(pose) -> support_cells
 
     def stop_if_asked(self, where: str) -> None:
         if self.should_stop is not None and self.should_stop():
@@ -149,7 +157,7 @@ class SearchPolicy:
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry, _ in objects:
-            candidates = [p for r in regions[entry.id] for p in (r.best, *r.extra)]
+            candidates = [p for r in regions[entry.id] for p in (r.best, *r.extra) if id(p) not in request.excluded]
             chosen = choose_instances(entry, candidates, max_instances, search_floor, self.instance_threshold)
             chosen = self.report(request.searches[entry.id], scene, chosen, min_confidence)
             poses.extend(chosen)
@@ -195,11 +203,34 @@ class SearchPolicy:
             proposals = scene.proposals.get(entry.id) if scene.proposals is not None and boxes is None else None
             request.regions[entry.id] = self._first_regions(request, entry, boxes, scene_feats, proposals)
             if proposals is not None:
+                request.proposal_objects.append(entry.id)
                 plans.append(self._proposal_plan(request, entry, proposals))
             elif scene.crop_source is not None:
                 plans.extend(self._box_plan(request, region) for region in request.regions[entry.id] if region.crop is not None)
+        self._exclude(request)
         self._run_plans(request, plans)
         return request.regions
+
+    def _exclude(self, request: _Request) -> None:
+        """Scene exclusion (`fcgf6d.exclusion`) among the objects searched without boxes: their
+        regions' poses that it removes, into `request.excluded`."""
+        share = self.cfg.proposal_exclusion_share
+        if share is None or len(request.proposal_objects) < 2:
+            return
+        poses = {oid: [p for r in request.regions[oid] for p in (r.best, *r.extra) if p is not None] for oid in request.proposal_objects}
+        scene = request.scene
+
+        def support(oid: int, index: int) -> np.ndarray:
+            pose, search = poses[oid][index], request.searches[oid]
+            if id(pose) not in request.supports:
+                request.supports[id(pose)] = support_cells(
+                    search.obj_points, search.obj_normals, pose.R, pose.t, scene.depth_mm, scene.K, search.tol_mm, search.spacing_mm
+                )
+            return request.supports[id(pose)]
+
+        confidences = {oid: [p.confidence for p in found] for oid, found in poses.items()}
+        removed = excluded_candidates(confidences, support, share, self.cfg.proposal_exclusion_confidence)
+        request.excluded = {id(poses[oid][i]) for oid, indices in removed.items() for i in indices}
 
     # ------------------------------------------------------------------ round 0
 
@@ -260,20 +291,18 @@ class SearchPolicy:
         stop = self.cfg.proposal_stop_confidence
         for rank, proposal in enumerate(proposals):
             if rank > 0:
-                settled = any(r.best is not None and r.best.confidence >= stop for r in regions)
+                settled = any(r.best is not None and r.best.confidence >= stop and id(r.best) not in request.excluded for r in regions)
                 if (request.max_instances == 1 and settled) or proposal.score < self.cfg.proposal_min_score:
                     return  # proposals come best-scored first: the rest have less colour evidence still
                 regions.append(Region(entry, proposal.bbox, None))
-                (pose,) = yield [_CropRequest(entry, proposal.bbox, proposal.centre_mm, "proposal_crops")]
-                regions[-1].offer(pose)
+                yield [_CropRequest(entry, proposal.bbox, proposal.centre_mm, "proposal_crops", regions[-1])]
             elif not regions:
                 continue
             region = regions[-1]
             if self.cfg.proposal_recentre and region.best is not None and region.best.confidence < stop:
                 centre = request.searches[entry.id].posed_centre(region.best)
                 bbox = proposal_box(centre, entry.diameter_mm, request.scene.K, request.scene.depth_mm.shape, self.cfg.proposal.box_radius)
-                (pose,) = yield [_CropRequest(entry, bbox, centre, "proposal_crops")]
-                region.offer(pose)
+                yield [_CropRequest(entry, bbox, centre, "proposal_crops", region)]
 
     def _box_plan(self, request: _Request, region: Region) -> Plan:
         """Re-centred and fallback crops of one box region (see the module doc)."""
@@ -284,8 +313,7 @@ class SearchPolicy:
             centre = search.posed_centre(region.best)
             crop_centre = region.crop.centre_mm
             if crop_centre is None or np.linalg.norm(centre - crop_centre) >= self.cfg.recentre_min_shift * diameter:
-                (pose,) = yield [_CropRequest(region.entry, region.bbox, centre, "recentre")]
-                region.offer(pose)
+                yield [_CropRequest(region.entry, region.bbox, centre, "recentre", region)]
         floor = max(self.instance_threshold, request.min_confidence)
         if not self.cfg.fallback or (region.best is not None and region.best.confidence >= floor):
             return
@@ -299,17 +327,14 @@ class SearchPolicy:
             self.cfg.fallback_ray_quantiles,
             self.cfg.fallback_depth_bands,
         )
-        poses = yield [_CropRequest(region.entry, region.bbox, c, "fallback") for c in centres]
-        for pose in poses:
-            region.offer(pose)
+        poses = yield [_CropRequest(region.entry, region.bbox, c, "fallback", region) for c in centres]
         found = [p for p in poses if p is not None]
         if self.cfg.recentre and found:
-            recentred = yield [_CropRequest(region.entry, region.bbox, search.posed_centre(p), "fallback") for p in found]
-            for pose in recentred:
-                region.offer(pose)
+            yield [_CropRequest(region.entry, region.bbox, search.posed_centre(p), "fallback", region) for p in found]
 
     def _run_plans(self, request: _Request, plans: list[Plan]) -> None:
-        """Drive the plans round by round: each round's crops in one network pass, then searched."""
+        """Drive the plans round by round: each round's crops in one network pass, then searched;
+        every pose is offered to its region (and scene exclusion redone) before the plans see them."""
         asks = [(plan, wanted) for plan in plans if (wanted := _advance(plan, None))]
         rounds = 0
         while asks:
@@ -318,8 +343,10 @@ class SearchPolicy:
             jobs = [(plan, ask) for plan, wanted in asks for ask in wanted]
             poses = self._search_fresh_crops(request, [ask for _, ask in jobs])
             by_plan: dict[int, list[PoseResult | None]] = {}
-            for (plan, _), pose in zip(jobs, poses):
+            for (plan, ask), pose in zip(jobs, poses):
+                ask.region.offer(pose)
                 by_plan.setdefault(id(plan), []).append(pose)
+            self._exclude(request)
             asks = [(plan, wanted) for plan, _ in asks if (wanted := _advance(plan, by_plan[id(plan)]))]
 
     def _search_fresh_crops(self, request: _Request, asks: list[_CropRequest]) -> list[PoseResult | None]:

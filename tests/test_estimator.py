@@ -476,3 +476,35 @@ def test_a_callers_nested_setting_keeps_the_checkpoints_other_tuned_fields(scene
     cfg = PoseEstimator(tuned, EstimatorConfig.model_validate({"proposal": {"chroma_bins": 24}})).cfg
     assert (cfg.proposal.box_radius, cfg.proposal.chroma_bins, cfg.hypotheses) == (0.4, 24, 4)
     assert PoseEstimator(tuned).cfg.proposal.chroma_bins == 16
+
+
+@pytest.mark.slow
+def test_scene_exclusion_keeps_a_second_object_off_a_surface_that_a_first_one_explains(scene) -> None:
+    """A twin (a catalogue entry with another object's model and features) poses exactly onto that
+    object: without exclusion both answer the same pose; with `proposal_exclusion_share` the twin's
+    pose there is excluded (a tie goes to the lower id), so the twin searches on and answers
+    elsewhere or not at all, while the object keeps its answer."""
+    import dataclasses
+
+    frame, catalogue, twice = scene
+    target = next(i.obj_id for i in sorted(frame.instances, key=lambda i: -i.visib_fract) if i.obj_id != twice)
+    twin = 99
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    answers = {}
+    for share in (None, 0.3):
+        bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(12))  # the same features both times
+        bundle.objects[twin] = dataclasses.replace(bundle.objects[target], id=twin, name="twin")
+        estimator = _OracleCrops(
+            _crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000, proposal_exclusion_share=share), oracle
+        )
+        prepared = estimator.prepare(rgbd, [], objects=[target, twin])
+        feats = estimator.scene_features([prepared])[0]
+        poses, not_found, _ = estimator.solve(prepared, feats, objects=[target, twin], detections=[])
+        answers[share] = ({p.object_id: p for p in poses}, not_found)
+    diameter = bundle.objects[target].diameter_mm
+    (alone, _), (excluded, not_found) = answers[None], answers[0.3]
+    assert _errors([alone[target]], frame, bundle, target)[0] < 0.1 * diameter
+    assert np.linalg.norm(alone[twin].t - alone[target].t) < 0.1 * diameter  # the twin on the object
+    assert min(alone[target].confidence, alone[twin].confidence) >= 0.7  # both could settle their search
+    assert np.allclose(excluded[target].R, alone[target].R) and np.allclose(excluded[target].t, alone[target].t)
+    assert twin in not_found or np.linalg.norm(excluded[twin].t - excluded[target].t) > 0.5 * diameter

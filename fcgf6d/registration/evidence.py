@@ -46,6 +46,7 @@ __all__ = [
     "outline_evidence",
     "point_spacing_mm",
     "pose_evidence",
+    "visible_model_points",
     "visible_surface_agreement",
 ]
 
@@ -134,7 +135,7 @@ def visible_surface_agreement(
         violation_ratio: share of visible points with ``z < depth - tol_mm`` (free space).
         n_visible: number of visible points (the denominator; both ratios are 0 when it is 0).
     """
-    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
+    visible = visible_model_points(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
     if visible is None:
         return 0.0, 0.0, 0
     _, _, _, z, measured = visible
@@ -143,7 +144,7 @@ def visible_surface_agreement(
     return float(agree.mean()), float(violation.mean()), len(z)
 
 
-def _visible_projection(
+def visible_model_points(
     points_mm: np.ndarray,
     normals: np.ndarray | None,
     R: np.ndarray,
@@ -244,7 +245,7 @@ def pose_evidence(
         outline: compute ``outline_continuity`` (else it keeps its no-evidence value, 0.5).
     """
     spacing = point_spacing_mm(np.asarray(points_mm, np.float64)) if spacing_mm is None else spacing_mm
-    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing)
+    visible = visible_model_points(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing)
     R = np.asarray(R, dtype=np.float64)
     outline_share = NO_EVIDENCE
     agree_ratio = violation_ratio = colour = normal = 0.0
@@ -306,7 +307,7 @@ def outline_evidence(
     """The ``outline_continuity`` that `pose_evidence(..., outline=True)` gives the pose (R, t),
     alone: for a pose scored without it whose reported confidence needs it. Arguments as there;
     ``NO_EVIDENCE`` when no model point is visible."""
-    visible = _visible_projection(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
+    visible = visible_model_points(points_mm, normals, R, t, depth_mm, K, tol_mm, spacing_mm)
     if visible is None:
         return NO_EVIDENCE
     return _outline_share(points_mm, np.asarray(R, np.float64), t, depth_mm, K, tol_mm, spacing_mm, visible[3], observation)
