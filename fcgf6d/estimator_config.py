@@ -15,8 +15,9 @@ __all__ = ["EstimatorConfig", "merge_settings", "parse_estimator_settings"]
 class EstimatorConfig(BaseModel):
     """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint.
 
-    The defaults are `lmo@14`'s search (production, `lmo@17`, also sets `proposal.box_radius` 0.4,
-    `proposals_per_neutral_object` 5 and `proposal_stop_confidence` 0.95 in its manifest); a
+    The defaults are `lmo@14`'s search (production, `lmo@18`, also sets `proposal.box_radius` 0.4,
+    `proposals_per_neutral_object` 5, `proposal_stop_confidence` 0.95 and `proposal_exclusion_share`
+    0.2 in its manifest); a
     checkpoint's manifest (`estimator`) narrows them for that model, and the service's settings
     (`POSE_ESTIMATOR__*`) win over both, field by field. Until lmo@13 the defaults were the paper's (10,000 uniform iterations, mutual matches, one hypothesis, no
     fallback): versions whose manifests left such a field unset now run with these (lmo@1-9 fall
