@@ -8,7 +8,7 @@ The types they pass around live in `fcgf6d.frames` (re-exported here).
 from __future__ import annotations
 
 import time
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -44,6 +44,8 @@ __all__ = [
     "points_in_boxes",
     "SceneFeatures",
 ]
+
+MAX_PROPOSALS = 16  # an object's proposals at most, as `EstimatorConfig.proposals_per_object`
 
 
 class PoseEstimator:
@@ -87,6 +89,7 @@ class PoseEstimator:
         detections: Sequence[Detection] = (),
         rng: np.random.Generator | None = None,
         objects: Sequence[int | str] | None = None,
+        instances: int | Mapping[int, int] = 1,
     ) -> PreparedScene:
         """Hole-fill, back-project, sample V_S points and voxelise at the checkpoint's Q.
 
@@ -102,6 +105,9 @@ class PoseEstimator:
             objects: the objects `solve` will be asked for (None: all). When each of them has a
                 full-resolution crop, the whole-scene sample is left out (`has_whole` False):
                 only the crops go through the network, and `solve` refuses other objects.
+            instances: how many instances `solve` will be asked for (`max_instances`), for every
+                object or per object id (others 1); with `proposals_per_instance` it multiplies
+                an object's proposals.
         """
         start = time.perf_counter()
         pre = self.bundle.preprocess
@@ -130,7 +136,7 @@ class PoseEstimator:
                 frame.K,
                 depth_mm.shape,
                 [(i, self.bundle.objects[i].diameter_mm, self.chroma[i]) for i in unboxed],
-                self.proposal_counts,
+                self._proposal_counts(instances),
                 self.cfg.proposal,
             )
             detections = [*detections, *proposal_detections(proposals, 0)]
@@ -275,9 +281,16 @@ class PoseEstimator:
             timings = {"proposals": scene.timings_ms.get("proposals", 0.0), **timings}
         return poses, not_found, timings
 
+    def _proposal_counts(self, instances: int | Mapping[int, int]) -> dict[int, int]:
+        """Each object's proposals for `instances` wanted (see `prepare`)."""
+        if not self.cfg.proposals_per_instance:
+            return self.proposal_counts
+        wanted = (lambda i: instances) if isinstance(instances, int) else (lambda i: instances.get(i, 1))
+        return {i: min(MAX_PROPOSALS, n * max(1, wanted(i))) for i, n in self.proposal_counts.items()}
+
     def estimate(self, frame: Frame, **kwargs) -> EstimateResult:
         """prepare + scene_features + solve for one frame."""
-        scene = self.prepare(frame, kwargs.get("detections", ()), objects=kwargs.get("objects"))
+        scene = self.prepare(frame, kwargs.get("detections", ()), objects=kwargs.get("objects"), instances=kwargs.get("max_instances", 1))
         start = time.perf_counter()
         feats = self.scene_features([scene])[0]
         network_ms = (time.perf_counter() - start) * 1e3

@@ -15,9 +15,9 @@ __all__ = ["EstimatorConfig", "merge_settings", "parse_estimator_settings"]
 class EstimatorConfig(BaseModel):
     """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint.
 
-    The defaults are `lmo@14`'s search (production, `lmo@18`, also sets `proposal.box_radius` 0.4,
-    `proposals_per_neutral_object` 5, `proposal_stop_confidence` 0.95 and `proposal_exclusion_share`
-    0.2 in its manifest); a
+    The defaults are `lmo@14`'s search (production, `lmo@19`, also sets `proposal.box_radius` 0.4,
+    `proposals_per_neutral_object` 5, `proposals_per_instance`, `proposal_stop_confidence` 0.95 and
+    `proposal_exclusion_share` 0.2 in its manifest); a
     checkpoint's manifest (`estimator`) narrows them for that model, and the service's settings
     (`POSE_ESTIMATOR__*`) win over both, field by field. Until lmo@13 the defaults were the paper's (10,000 uniform iterations, mutual matches, one hypothesis, no
     fallback): versions whose manifests left such a field unset now run with these (lmo@1-9 fall
@@ -82,6 +82,11 @@ class EstimatorConfig(BaseModel):
     # score as 6 do once later ranks need colour evidence, below).
     proposals_per_neutral_object: int = Field(4, ge=1, le=16)
     proposal_stop_confidence: float = Field(0.85, ge=0, le=1)
+    # An object asked for k > 1 instances gets k times its proposals (at most 16; every one is
+    # searched when k > 1): each proposal is one candidate instance, and a grey-ish object's first
+    # ones land on other grey objects, so two instances need more than one instance's budget.
+    # False: the same proposals whatever k (as until lmo@18; lmo@19 sets it).
+    proposals_per_instance: bool = False
     # A later-ranked proposal is searched only when its colour evidence (the sum of clipped
     # log-ratios, `fcgf6d.proposals`) is at least this; the first-ranked one always. Objects not in
     # view stop early: on the second tune split (seed 3001) -50 cut the crops per frame from 20.7

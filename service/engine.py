@@ -242,7 +242,9 @@ class Engine:
         if not np.any(request.frame.depth):
             # Nothing measured: every object is "not found"; the network has nothing to look at.
             return EstimateOutcome(model, [], objects, nothing)
-        scene = await self.run_cpu(_unless_cancelled, cancel, model.estimator.prepare, request.frame, detections, objects=objects)
+        scene = await self.run_cpu(
+            _unless_cancelled, cancel, model.estimator.prepare, request.frame, detections, objects=objects, instances=request.max_instances
+        )
         if scene.network_points < MIN_SCENE_POINTS:  # e.g. everything beyond max_depth_mm
             return EstimateOutcome(model, [], objects, {**nothing, "preprocess": scene.timings_ms.get("preprocess", 0.0)})
         if self._queue is None:

@@ -508,3 +508,26 @@ def test_scene_exclusion_keeps_a_second_object_off_a_surface_that_a_first_one_ex
     assert min(alone[target].confidence, alone[twin].confidence) >= 0.7  # both could settle their search
     assert np.allclose(excluded[target].R, alone[target].R) and np.allclose(excluded[target].t, alone[target].t)
     assert twin in not_found or np.linalg.norm(excluded[twin].t - excluded[target].t) > 0.5 * diameter
+
+
+def test_proposals_per_instance_gives_an_object_asked_for_more_instances_more_proposals(scene) -> None:
+    """With `proposals_per_instance` an object asked for k instances gets k times its proposals, the
+    first ones the same as for one instance; other objects and the flag's absence change nothing."""
+    frame, catalogue, twice = scene
+    bundle, _ = _oracle(frame, catalogue, np.random.default_rng(13))
+    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+    asked = sorted({i.obj_id for i in frame.instances})
+    settings = dict(proposals_per_object=2, proposals_per_neutral_object=2)
+    plain = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(**settings))
+    scaled = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(**settings, proposals_per_instance=True))
+    one = scaled.prepare(rgbd, [], objects=asked)
+    unscaled = plain.prepare(rgbd, [], objects=asked, instances=3)
+    per_object = scaled.prepare(rgbd, [], objects=asked, instances={twice: 3})
+    everyone = scaled.prepare(rgbd, [], objects=asked, instances=2)
+    counts = {oid: len(p) for oid, p in one.proposals.items()}
+    assert set(counts.values()) == {2}
+    assert {oid: len(p) for oid, p in unscaled.proposals.items()} == counts
+    assert {oid: len(p) for oid, p in per_object.proposals.items()} == {**counts, twice: 6}
+    assert {oid: len(p) for oid, p in everyone.proposals.items()} == dict.fromkeys(counts, 4)
+    first = [p.centre_mm for p in one.proposals[twice]]
+    assert all(np.allclose(a, p.centre_mm) for a, p in zip(first, per_object.proposals[twice]))

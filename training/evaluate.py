@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections import Counter
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -113,8 +114,9 @@ def evaluate_bundle(
         frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
         boxes = [gt_box(inst.mask_visib) if prior == "gt" else None for inst in instances]
         start = time.perf_counter()
+        counts = Counter(i.obj_id for i in instances)  # each object is solved for its instance count
         scene = estimator.prepare(
-            frame, [Detection(i.obj_id, b) for i, b in zip(instances, boxes) if b], objects=[i.obj_id for i in instances]
+            frame, [Detection(i.obj_id, b) for i, b in zip(instances, boxes) if b], objects=[i.obj_id for i in instances], instances=counts
         )
         feats = estimator.scene_features([scene])[0]
         shared_ms = (time.perf_counter() - start) * 1e3
