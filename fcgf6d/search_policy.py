@@ -101,7 +101,8 @@ class _Request:
     regions: dict[int, list[Region]] = field(default_factory=dict)
     proposal_objects: list[int] = field(default_factory=list)  # searched without boxes
     excluded: set[int] = field(default_factory=set)  # id() of poses scene exclusion removed
-    supports: dict[int, np.ndarray] = field(default_factory=dict)  # id(pose) -> support_cells
+    # id(pose) -> (the pose, its support_cells); holding the pose keeps its id from being reused
+    supports: dict[int, tuple[PoseResult, np.ndarray]] = field(default_factory=dict)
 
     def stop_if_asked(self, where: str) -> None:
         if self.should_stop is not None and self.should_stop():
@@ -223,10 +224,11 @@ class SearchPolicy:
         def support(oid: int, index: int) -> np.ndarray:
             pose, search = poses[oid][index], request.searches[oid]
             if id(pose) not in request.supports:
-                request.supports[id(pose)] = support_cells(
+                cells = support_cells(
                     search.obj_points, search.obj_normals, pose.R, pose.t, scene.depth_mm, scene.K, search.tol_mm, search.spacing_mm
                 )
-            return request.supports[id(pose)]
+                request.supports[id(pose)] = (pose, cells)
+            return request.supports[id(pose)][1]
 
         confidences = {oid: [p.confidence for p in found] for oid, found in poses.items()}
         removed = excluded_candidates(confidences, support, share, self.cfg.proposal_exclusion_confidence)
