@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator  # noqa: E402
 from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
-from fcgf6d.exclusion import excluded_candidates, support_cells  # noqa: E402
+from fcgf6d.exclusion import excluded_candidates  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from fcgf6d.proposals import is_neutral  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
@@ -102,10 +102,7 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
                 ranks.append((pose.confidence, ok))
                 reported.append(policy.report(scorer, scene, [pose], 0.0)[0].confidence)
                 poses.append([*map(float, np.asarray(pose.R).ravel()), *map(float, np.asarray(pose.t).ravel())])
-                cells = support_cells(
-                    scorer.obj_points, scorer.obj_normals, pose.R, pose.t, scene.depth_mm, scene.K, scorer.tol_mm, scorer.spacing_mm
-                )
-                supports.append([int(c) for c in cells])
+                supports.append([int(c) for c in scorer.support(scene, pose)])
             scores = [float(p.score) for p in (scene.proposals or {}).get(oid, [])][: len(ranks)]
             traces.append(
                 Trace(index, oid, bool(instances), is_neutral(entry.colors.cpu().numpy()), ranks, scores, reported, poses, supports)

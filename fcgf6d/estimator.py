@@ -15,7 +15,7 @@ import torch
 
 from fcgf6d.bundle import ModelBundle
 from fcgf6d.crops import crops_of, cut_crop
-from fcgf6d.estimator_config import EstimatorConfig, merge_settings
+from fcgf6d.estimator_config import MAX_PROPOSALS, EstimatorConfig, merge_settings
 from fcgf6d.features import compute_features
 from fcgf6d.frames import (
     Detection,
@@ -44,8 +44,6 @@ __all__ = [
     "points_in_boxes",
     "SceneFeatures",
 ]
-
-MAX_PROPOSALS = 16  # an object's proposals at most, as `EstimatorConfig.proposals_per_object`
 
 
 class PoseEstimator:

@@ -9,7 +9,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from fcgf6d.proposals import ProposalConfig
 
-__all__ = ["EstimatorConfig", "merge_settings", "parse_estimator_settings"]
+__all__ = ["MAX_PROPOSALS", "EstimatorConfig", "merge_settings", "parse_estimator_settings"]
+
+MAX_PROPOSALS = 16  # an object's proposals at most, however many instances it is asked for
 
 
 class EstimatorConfig(BaseModel):
@@ -76,13 +78,13 @@ class EstimatorConfig(BaseModel):
     # later proposals go through the network only while its best pose so far scores below
     # `proposal_stop_confidence`. False: the whole-scene sample, as before (docs/detection_free.md).
     proposals: bool = True
-    proposals_per_object: int = Field(3, ge=1, le=16)
+    proposals_per_object: int = Field(3, ge=1, le=MAX_PROPOSALS)
     # Colour cannot rank a grey-ish object's candidates (`fcgf6d.proposals.is_neutral`): it gets
     # more (tune split, lmo@13: glue 0.60 -> 0.90 ADD(S)-0.1d at 6 instead of 3; lmo@14: 4 of them
     # score as 6 do once later ranks need colour evidence, below).
-    proposals_per_neutral_object: int = Field(4, ge=1, le=16)
+    proposals_per_neutral_object: int = Field(4, ge=1, le=MAX_PROPOSALS)
     proposal_stop_confidence: float = Field(0.85, ge=0, le=1)
-    # An object asked for k > 1 instances gets k times its proposals (at most 16; every one is
+    # An object asked for k > 1 instances gets k times its proposals (at most MAX_PROPOSALS; every one is
     # searched when k > 1): each proposal is one candidate instance, and a grey-ish object's first
     # ones land on other grey objects, so two instances need more than one instance's budget.
     # False: the same proposals whatever k (as until lmo@18; lmo@19 sets it).

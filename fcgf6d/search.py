@@ -14,6 +14,7 @@ import torch
 
 from fcgf6d.bundle import ModelBundle, ObjectEntry
 from fcgf6d.estimator_config import EstimatorConfig
+from fcgf6d.exclusion import support_cells
 from fcgf6d.frames import PoseResult, PreparedScene, SceneCrop
 from fcgf6d.geometry import backproject
 from fcgf6d.matching import mutual_nearest
@@ -103,6 +104,11 @@ class ObjectSearch:
     def posed_centre(self, pose: PoseResult) -> np.ndarray:
         """(3,) mm: the centre of the model's bounding box under `pose`, where training centred its crops."""
         return pose.R @ self.box_centre_mm + pose.t
+
+    def support(self, scene: PreparedScene, pose: PoseResult) -> np.ndarray:
+        """`fcgf6d.exclusion.support_cells` of `pose` in `scene`: where the posed model agrees
+        with the measured depth, within the search's inlier distance."""
+        return support_cells(self.obj_points, self.obj_normals, pose.R, pose.t, scene.depth_mm, scene.K, self.tol_mm, self.spacing_mm)
 
     def _score(self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray, n_pairs: int) -> Best:
         """The candidate (confidence, R, t, evidence, inliers) of the pose (R, t) found by `reg`."""

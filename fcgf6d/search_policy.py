@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from fcgf6d.bundle import ModelBundle, ObjectEntry
 from fcgf6d.crops import crops_of, cut_crop, fallback_centres, in_box_region
 from fcgf6d.estimator_config import EstimatorConfig
-from fcgf6d.exclusion import excluded_candidates, support_cells
+from fcgf6d.exclusion import excluded_candidates
 from fcgf6d.frames import (
     SOLVE_STAGES,
     Cancelled,
@@ -158,7 +158,7 @@ class SearchPolicy:
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry, _ in objects:
-            candidates = [p for r in regions[entry.id] for p in (r.best, *r.extra) if id(p) not in request.excluded]
+            candidates = [p for p in _poses_of(regions[entry.id]) if id(p) not in request.excluded]
             chosen = choose_instances(entry, candidates, max_instances, search_floor, self.instance_threshold)
             chosen = self.report(request.searches[entry.id], scene, chosen, min_confidence)
             poses.extend(chosen)
@@ -218,16 +218,12 @@ class SearchPolicy:
         share = self.cfg.proposal_exclusion_share
         if share is None or len(request.proposal_objects) < 2:
             return
-        poses = {oid: [p for r in request.regions[oid] for p in (r.best, *r.extra) if p is not None] for oid in request.proposal_objects}
-        scene = request.scene
+        poses = {oid: _poses_of(request.regions[oid]) for oid in request.proposal_objects}
 
         def support(oid: int, index: int) -> np.ndarray:
-            pose, search = poses[oid][index], request.searches[oid]
+            pose = poses[oid][index]
             if id(pose) not in request.supports:
-                cells = support_cells(
-                    search.obj_points, search.obj_normals, pose.R, pose.t, scene.depth_mm, scene.K, search.tol_mm, search.spacing_mm
-                )
-                request.supports[id(pose)] = (pose, cells)
+                request.supports[id(pose)] = (pose, request.searches[oid].support(request.scene, pose))
             return request.supports[id(pose)][1]
 
         confidences = {oid: [p.confidence for p in found] for oid, found in poses.items()}
@@ -387,6 +383,11 @@ class SearchPolicy:
             with ThreadPoolExecutor(workers, thread_name_prefix="pose-solve") as pool:
                 return list(pool.map(search_one, items))
         return [search_one(item) for item in items]
+
+
+def _poses_of(regions: Sequence[Region]) -> list[PoseResult]:
+    """Every pose the regions found (each one's best, then its further instances)."""
+    return [p for r in regions for p in (r.best, *r.extra) if p is not None]
 
 
 def _advance(plan: Plan, poses: list[PoseResult | None] | None) -> list[_CropRequest]:
