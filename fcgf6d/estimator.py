@@ -120,6 +120,7 @@ class PoseEstimator:
         keep = cloud.points_mm[:, 2] <= pre.max_depth_mm
         points, colors, pixels = cloud.points_mm[keep], cloud.colors[keep], cloud.pixels[keep]
         crops: list[SceneCrop] = []
+        cropless: set[tuple[int, tuple[float, ...]]] = set()
         wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
         proposals = None
         uses_crops = pre.crop_factor is not None and pre.crop_resolution == "full"
@@ -142,7 +143,9 @@ class PoseEstimator:
         if uses_crops:
             # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
             # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
-            crops = [c for det in detections if (c := cut_crop(points, colors, pixels, None, det, self.bundle, crop_rng)) is not None]
+            cut = [(det, cut_crop(points, colors, pixels, None, det, self.bundle, crop_rng)) for det in detections]
+            crops = [c for _, c in cut if c is not None]
+            cropless = {(int(det.object_id), tuple(det.bbox)) for det, c in cut if c is None}
         crop_source = (points, colors, pixels) if proposals is not None or (crops and (self.cfg.recentre or self.cfg.fallback)) else None
         has_whole = proposals is None and not (wanted is not None and crops and wanted <= {c.object_id for c in crops})
         if has_whole:
@@ -164,6 +167,7 @@ class PoseEstimator:
             crop_source=crop_source,
             proposals=proposals,
             rgb=np.asarray(frame.rgb),
+            cropless_boxes=cropless,
         )
         if pre.crop_factor is not None and pre.crop_resolution == "sampled":
             source = (prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)
@@ -257,7 +261,13 @@ class PoseEstimator:
                 raise ValueError(f"the scene was prepared with proposals for other objects; objects {unknown} have none")
         if not scene.has_whole:
             searched_in_boxes = [e for e in entries if e.id in boxes or scene.proposals is None]
-            uncropped = [e.id for e in searched_in_boxes if not crops_of(scene, e.id, boxes.get(e.id))]
+            # A box with too few points for a crop is searched and found empty, not refused.
+            uncropped = [
+                e.id
+                for e in searched_in_boxes
+                if not crops_of(scene, e.id, boxes.get(e.id))
+                and not all(b is not None and (e.id, tuple(b)) in scene.cropless_boxes for b in boxes.get(e.id) or [None])
+            ]
             if uncropped:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
         poses, not_found, timings = self.policy.solve(

@@ -88,6 +88,8 @@ class PreparedScene:
         first}; `crops` holds each object's first-ranked one. None: the request had detections
         (or the checkpoint does not use crops).
     rgb: (H, W, 3) uint8 the frame's image, for the appearance features.
+    cropless_boxes: (object id, bbox) of the detections whose box held too few points for a
+        crop: their object is searched there and not found, whatever `has_whole` says.
     """
 
     points_mm: np.ndarray
@@ -103,6 +105,7 @@ class PreparedScene:
     crop_source: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     proposals: dict[int, list[Any]] | None = None
     rgb: np.ndarray | None = None
+    cropless_boxes: set[tuple[int, tuple[float, ...]]] = field(default_factory=set)
     _observation: Any = None
 
     def observation(self) -> Any:

@@ -103,3 +103,21 @@ def test_detections_still_take_the_boxed_path(server) -> None:
     assert "proposals" not in answer["timings_ms"] or answer["timings_ms"]["proposals"] is None
     assert json.dumps(answer["poses"])  # a pose answer, boxed
     assert [p["object_id"] for p in answer["poses"]] == [inst["obj_id"]]
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {"detections": [{"object_id": 5, "bbox": [0, 0, 2, 2]}]},  # every object: 5 boxed, the rest box-free
+        {"objects": [5, 9], "detections": [{"object_id": 5, "bbox": [5000, 5000, 40, 40]}]},  # a box outside the image
+    ],
+)
+def test_a_box_without_points_beside_box_free_objects_is_not_found_not_a_500(server, extra) -> None:
+    # Issue 33 row 2: the whole-scene sample is left out once box-free proposals exist, and the
+    # boxed object, with no crop, made solve raise (a 500).
+    frame = _render(seed=6162, objects=(6, 6), second_instance=0.0)
+    answer = _estimate(server, frame, **extra)
+    assert 5 in answer["not_found"] and 5 not in [p["object_id"] for p in answer["poses"]], answer
+    assert answer["timings_ms"]["proposals"] > 0  # the others were searched without boxes
+    searched = set(extra.get("objects", [1, 5, 6, 8, 9, 10, 11, 12])) - {5}
+    assert {p["object_id"] for p in answer["poses"]} | set(answer["not_found"]) >= searched
