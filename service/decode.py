@@ -37,6 +37,10 @@ MIN_FOCAL_PX, MAX_FOCAL_PX, MAX_CENTRE_PX = 1.0, 1e6, 1e6  # below 1 px the fiel
 TEXT_PART_BYTES = {"intrinsics": 4096, "objects": 64 * 1024, "detections": 64 * 1024}
 SCALAR_PART_BYTES = 256  # depth_scale, max_instances, min_confidence, refine
 _ID_TEXT = re.compile(r"-?[0-9]{1,10}")  # ASCII digits: "²".isdigit() is True but int("²") fails
+# int() and float() also take other scripts' digits ("٥" is 5) and underscores ("1_0" is 10):
+# scalar parts are plain ASCII decimals.
+_INT_TEXT = re.compile(r"[+-]?[0-9]{1,18}")
+_FLOAT_TEXT = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]{1,3})?")
 
 
 @dataclass(frozen=True)
@@ -131,10 +135,9 @@ def parse_intrinsics(part: FormPart) -> np.ndarray:
 
 def _number(part: FormPart) -> float:
     text = _text(part)
-    try:
-        return float(text)
-    except ValueError:
-        raise ApiError(422, "invalid_part_type", f"{part.name} must be a number, got {text[:40]!r}") from None
+    if not _FLOAT_TEXT.fullmatch(text):
+        raise ApiError(422, "invalid_part_type", f"{part.name} must be a decimal number in ASCII (e.g. 0.5), got {text[:40]!r}")
+    return float(text)
 
 
 def parse_depth_scale(part: FormPart) -> float:
@@ -147,10 +150,9 @@ def parse_depth_scale(part: FormPart) -> float:
 
 def parse_max_instances(part: FormPart, cap: int) -> int:
     text = _text(part)
-    try:
-        value = int(text)
-    except ValueError:
-        raise ApiError(422, "invalid_part_type", f"max_instances must be an integer, got {text[:40]!r}") from None
+    if not _INT_TEXT.fullmatch(text):
+        raise ApiError(422, "invalid_part_type", f"max_instances must be an integer in ASCII digits (e.g. 2), got {text[:40]!r}")
+    value = int(text)
     if not 1 <= value <= cap:
         raise ApiError(422, "invalid_part_type", f"max_instances must be between 1 and {cap} (server limit), got {value}")
     return value

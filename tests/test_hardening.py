@@ -362,6 +362,14 @@ HOSTILE_PARTS = [
     ({"max_instances": "9" * 5000}, 413, "part_too_large"),
     ({"max_instances": "²"}, 422, "invalid_part_type"),
     ({"depth_scale": "1e999"}, 400, "invalid_depth_scale"),
+    # Issue 33 row 7: int() and float() read other scripts' digits and underscores.
+    ({"max_instances": "\u0665"}, 422, "invalid_part_type"),  # Arabic-Indic five
+    ({"max_instances": "\uff12"}, 422, "invalid_part_type"),  # fullwidth two
+    ({"max_instances": "1_0"}, 422, "invalid_part_type"),
+    ({"depth_scale": "1_0"}, 422, "invalid_part_type"),
+    ({"min_confidence": "0.\u0665"}, 422, "invalid_part_type"),
+    ({"min_confidence": "nan"}, 422, "invalid_part_type"),
+    ({"depth_scale": "infinity"}, 422, "invalid_part_type"),
 ]
 
 
