@@ -266,7 +266,7 @@ class PoseEstimator:
                 e.id
                 for e in searched_in_boxes
                 if not crops_of(scene, e.id, boxes.get(e.id))
-                and not all(b is not None and (e.id, tuple(b)) in scene.cropless_boxes for b in boxes.get(e.id) or [None])
+                and not (e.id in boxes and all((e.id, tuple(b)) in scene.cropless_boxes for b in boxes[e.id]))
             ]
             if uncropped:
                 raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")

@@ -26,6 +26,8 @@ __all__ = ["S3Backend", "client_errors"]
 
 _REFUSED = {"PreconditionFailed", "ConditionalRequestConflict", "412", "409"}
 _MISSING = {"NoSuchKey", "404", "NotFound"}  # head_object answers a bare "404"
+CONNECT_TIMEOUT_S = 5.0  # per attempt
+READ_TIMEOUT_S = 15.0  # per socket read (a whole download may take longer)
 
 
 def client_errors() -> tuple[type[Exception], ...]:
@@ -63,7 +65,10 @@ class S3Backend:
             except ImportError:
                 raise ImportError("an s3:// model store needs boto3: pip install 'fcgf6d-pose[s3]'") from None
             # Adaptive retries ride out a busy MinIO; boto3 reads endpoint and credentials itself.
-            client = boto3.client("s3", config=Config(retries={"max_attempts": 5, "mode": "adaptive"}))
+            # Its default 60 s connect and read timeouts, times 5 attempts, let a stopped endpoint
+            # hold a call for 10 minutes: a socket read that stalls fails in 15 s instead.
+            config = Config(connect_timeout=CONNECT_TIMEOUT_S, read_timeout=READ_TIMEOUT_S, retries={"max_attempts": 5, "mode": "adaptive"})
+            client = boto3.client("s3", config=config)
         self.client = client
 
     def create_bucket(self) -> bool:

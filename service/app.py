@@ -49,6 +49,7 @@ from service.schemas import (
     Pose,
     ReadyResponse,
     ReloadResponse,
+    ReloadStatus,
     Timings,
 )
 from service.settings import Settings, admin_token
@@ -188,7 +189,9 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
 
     @app.get("/readyz", response_model=ReadyResponse, responses={503: {"model": ErrorResponse}}, tags=["probes"])
     async def readyz() -> ReadyResponse:
-        return ReadyResponse(ready=True, model=_model_ref(engine.require_model()))
+        last = reloader.last
+        status = ReloadStatus(result=last.result, message=last.public, at=last.at) if last is not None else None
+        return ReadyResponse(ready=True, model=_model_ref(engine.require_model()), reload=status)
 
     @app.get("/metrics", tags=["probes"], response_class=Response)
     async def metrics_endpoint() -> Response:

@@ -63,6 +63,12 @@ class ServiceMetrics:
             buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5),
             registry=reg,
         )
+        self.reload_failing = Gauge(
+            "pose_model_reload_failing", "1 while the latest model-store check failed (the old model keeps serving)", registry=reg
+        )
+        self.store_stalled_calls = Gauge(
+            "pose_model_store_stalled_calls", "Model-store calls past their deadline and not yet returned", registry=reg
+        )
         self.model_load_seconds = Histogram(
             "pose_model_load_seconds",
             "Resolve + verify + load + warm-up time of a model version",

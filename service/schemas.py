@@ -21,6 +21,7 @@ __all__ = [
     "ObjectsResponse",
     "Pose",
     "ReadyResponse",
+    "ReloadStatus",
     "ReloadResponse",
     "Timings",
 ]
@@ -105,10 +106,20 @@ class HealthResponse(BaseModel):
     status: str = Field(examples=["ok"])
 
 
+class ReloadStatus(BaseModel):
+    """The latest model-store check that swapped a version in or failed (paths and error texts
+    are in the log and in the admin /v1/reload answer, not here)."""
+
+    result: str = Field(description="success or failure")
+    message: str
+    at: str = Field(description="when, ISO 8601 UTC")
+
+
 class ReadyResponse(BaseModel):
     ready: bool
     model: ModelRef | None = None
     message: str | None = Field(None, description="why the service is not ready (last load error)")
+    reload: ReloadStatus | None = Field(None, description="the latest model-store check that did something; a failure keeps the old model")
 
 
 class ModelInfo(BaseModel):

@@ -101,6 +101,12 @@ class Settings(BaseSettings):
 
     # Hot reload.
     reload_poll_s: float = Field(5.0, ge=0, description="seconds between model store checks (0 = never)")
+    store_timeout_s: float = Field(
+        20.0, gt=0, description="longest wait for one model store read of a check (watch token, alias); a failed check past it"
+    )
+    load_timeout_s: float = Field(
+        300.0, gt=0, description="longest time to download, verify, load and warm up a new version; refused past it"
+    )
 
     # Process.
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
