@@ -197,14 +197,16 @@ class PoseEstimator:
             return []
         use_rgb = self.bundle.preprocess.use_rgb
         feats_in = [cloud.colors if use_rgb else np.ones((len(cloud.colors), 1), np.float32) for cloud in clouds]
+        feats: list[torch.Tensor] = []
         with torch.inference_mode():
-            feats = compute_features(
-                self.bundle.scene_net,
-                [cloud.coords for cloud in clouds],
-                feats_in,
-                self.bundle.device,
-                autocast=self.bundle.device.type == "cuda",
-            )
+            for group in _passes([len(cloud.coords) for cloud in clouds], self.cfg.network_pass_points):
+                feats += compute_features(
+                    self.bundle.scene_net,
+                    [clouds[i].coords for i in group],
+                    [feats_in[i] for i in group],
+                    self.bundle.device,
+                    autocast=self.bundle.device.type == "cuda",
+                )
         if self.bundle.preprocess.normalize_features:
             feats = [torch.nn.functional.normalize(f.float(), dim=1) for f in feats]
         return feats
@@ -289,6 +291,19 @@ class PoseEstimator:
             timings = {"proposals": scene.timings_ms.get("proposals", 0.0), **timings}
         return poses, not_found, timings
 
+    @property
+    def fallback_crops(self) -> int:
+        """Crops a box whose pose is doubtful adds (its fallback centres); 0 without fallback."""
+        return len(self.cfg.fallback_ray_quantiles) + len(self.cfg.fallback_depth_bands) if self.cfg.fallback else 0
+
+    def proposal_crops(self, object_id: int, instances: int) -> int:
+        """The crops object `object_id` takes at most when searched without a box, for
+        `instances` wanted (1 where it is searched in the whole-scene sample instead)."""
+        pre = self.bundle.preprocess
+        if not (self.cfg.proposals and pre.crop_factor is not None and pre.crop_resolution == "full"):
+            return 1
+        return self._proposal_counts(instances)[object_id]
+
     def _proposal_counts(self, instances: int | Mapping[int, int]) -> dict[int, int]:
         """Each object's proposals for `instances` wanted (see `prepare`)."""
         if not self.cfg.proposals_per_instance:
@@ -306,3 +321,17 @@ class PoseEstimator:
         timings = {"preprocess": scene.timings_ms["preprocess"], "network": network_ms, **timings}
         timings["total"] = sum(timings.values())
         return EstimateResult(poses=poses, not_found=not_found, timings_ms=timings)
+
+
+def _passes(sizes: Sequence[int], max_points: int) -> list[list[int]]:
+    """Consecutive groups of cloud indices, each of at most `max_points` points in all (a bigger
+    cloud alone): the clouds' order is kept, so the features come back in it."""
+    groups: list[list[int]] = []
+    total = 0
+    for i, size in enumerate(sizes):
+        if not groups or total + size > max_points:
+            groups.append([])
+            total = 0
+        groups[-1].append(i)
+        total += size
+    return groups

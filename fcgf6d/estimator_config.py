@@ -34,6 +34,10 @@ class EstimatorConfig(BaseModel):
     ransac_iterations: int = Field(1_500, ge=10)
     inlier_voxels: float = Field(2.0, gt=0, description="RANSAC inlier distance in voxels")
     matching_budget_mb: float = Field(64.0, gt=0)
+    # Points of one scene-network pass: a request's crops (and a batch's frames) go through in
+    # passes of at most this many, so that the activations of a 64-box request cannot take
+    # gigabytes at once (docs/service.md, "Cost model"). A bigger cloud goes alone.
+    network_pass_points: int = Field(120_000, ge=1)
     # 1 = mutual nearest neighbours (the paper); k > 1 keeps each object point's k nearest scene
     # points (for weaker features: k = 8 doubled ADD(S)-0.1d of the CPU demo model on its
     # calibration renders, so its checkpoint records it, see PoseEstimator).

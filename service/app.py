@@ -27,6 +27,7 @@ from fcgf6d.frames import Cancelled
 from model_store import ModelStore
 from service import __version__
 from service.admin import AdminGuard
+from service.cost import Admission
 from service.decode import decode_estimate
 from service.engine import Engine, EstimateOutcome
 from service.errors import ApiError, error_body, overloaded
@@ -34,7 +35,7 @@ from service.loader import LoadedModel, resolve_device
 from service.logging import log_fields
 from service.metrics import CONTENT_TYPE_LATEST, ServiceMetrics
 from service.middleware import BodyLimitMiddleware, RequestContextMiddleware
-from service.multipart import FormPart, is_multipart, read_multipart, timed_chunks
+from service.multipart import FormPart, is_multipart, read_multipart
 from service.reloader import Reloader
 from service.schemas import (
     ErrorResponse,
@@ -148,6 +149,8 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
         version=__version__,
         description="6D object poses from one RGB-D frame. Units: mm, camera x right, y down, z forward.",
         lifespan=lifespan,
+        # A trailing slash is a 404 naming the endpoint, not a 307 to follow (POST /v1/reload/).
+        redirect_slashes=False,
     )
     app.state.settings, app.state.store, app.state.metrics = settings, store, metrics
     app.state.engine, app.state.reloader = engine, reloader
@@ -183,17 +186,19 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
 
     # ------------------------------------------------------------------ routes
 
-    @app.get("/healthz", response_model=HealthResponse, tags=["probes"])
+    @app.api_route("/healthz", response_model=HealthResponse, tags=["probes"], methods=["GET", "HEAD"])
     async def healthz() -> HealthResponse:
         return HealthResponse(status="ok")
 
-    @app.get("/readyz", response_model=ReadyResponse, responses={503: {"model": ErrorResponse}}, tags=["probes"])
+    @app.api_route(
+        "/readyz", response_model=ReadyResponse, responses={503: {"model": ErrorResponse}}, tags=["probes"], methods=["GET", "HEAD"]
+    )
     async def readyz() -> ReadyResponse:
         last = reloader.last
         status = ReloadStatus(result=last.result, message=last.public, at=last.at) if last is not None else None
         return ReadyResponse(ready=True, model=_model_ref(engine.require_model()), reload=status)
 
-    @app.get("/metrics", tags=["probes"], response_class=Response)
+    @app.api_route("/metrics", tags=["probes"], response_class=Response, methods=["GET", "HEAD"])
     async def metrics_endpoint() -> Response:
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
@@ -279,9 +284,8 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
         # When no admission slot is free now, refuse before reading the body: shedding is cheap.
         engine.check_capacity()
         with engine.upload_slot():
-            try:
-                chunks = timed_chunks(request.stream(), settings.body_chunk_timeout_s, settings.upload_timeout_s)
-                parts = await read_multipart(chunks, content_type)
+            try:  # BodyLimitMiddleware bounds its size and pace (408 body_timeout)
+                parts = await read_multipart(request.stream(), content_type)
             except ClientDisconnect:
                 raise ApiError(400, "client_disconnected", "the client closed the connection before sending the whole body") from None
         with engine.admit():
@@ -311,6 +315,23 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
                 cancel.set()
                 return
 
+    def _admission(model: LoadedModel) -> Admission:
+        def resolve(ref: int | str) -> int | None:
+            try:
+                return model.bundle.object_by_ref(ref).id
+            except KeyError:
+                return None
+
+        return Admission(
+            cost=settings.cost,
+            resolve=resolve,
+            proposals_of=model.estimator.proposal_crops,
+            every_object=sorted(model.bundle.objects),
+            fallback_crops=model.estimator.fallback_crops,
+            seconds_limit=settings.admission_time_share * settings.request_timeout_s,
+            mebibytes_limit=settings.memory_budget_mb,
+        )
+
     async def _answer(parts: dict[str, FormPart], cancel: threading.Event) -> EstimateResponse:
         loop = asyncio.get_running_loop()
         received = loop.time()
@@ -323,8 +344,10 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             max_detections=settings.max_detections,
             max_request_cost=settings.max_request_cost,
             catalogue_size=len(model.bundle.objects),
+            admission=_admission(model) if settings.admission_model else None,
         )
-        outcome = await engine.estimate(decoded, cancel)
+        with engine.reserve_memory(decoded.predicted_mb):
+            outcome = await engine.estimate(decoded, cancel)
         poses, not_found = _poses(outcome)
         timings = {"decode": decoded.decode_ms, **outcome.timings_ms}
         if not decoded.refine:
@@ -342,7 +365,13 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
         )
 
     # Outermost last: the request context (ids, logs, metrics) wraps the body limit.
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_bytes=settings.max_body_bytes,
+        idle_timeout_s=settings.body_chunk_timeout_s,
+        total_timeout_s=settings.upload_timeout_s,
+        max_header_bytes=settings.max_header_bytes,
+    )
     app.add_middleware(
         RequestContextMiddleware,
         metrics=metrics,

@@ -21,6 +21,7 @@ import numpy as np
 from fcgf6d.bundle import ModelBundle
 from fcgf6d.estimator import Detection, Frame
 from fcgf6d.geometry import intrinsics_matrix
+from service.cost import Admission
 from service.errors import ApiError
 from service.imaging import decode_depth, decode_rgb, read_header
 from service.multipart import FormPart
@@ -38,9 +39,9 @@ TEXT_PART_BYTES = {"intrinsics": 4096, "objects": 64 * 1024, "detections": 64 * 
 SCALAR_PART_BYTES = 256  # depth_scale, max_instances, min_confidence, refine
 _ID_TEXT = re.compile(r"-?[0-9]{1,10}")  # ASCII digits: "²".isdigit() is True but int("²") fails
 # int() and float() also take other scripts' digits ("٥" is 5) and underscores ("1_0" is 10):
-# scalar parts are plain ASCII decimals.
+# scalar parts are plain ASCII decimals (inf and nan parse, to be refused by the range checks).
 _INT_TEXT = re.compile(r"[+-]?[0-9]{1,18}")
-_FLOAT_TEXT = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]{1,3})?")
+_FLOAT_TEXT = re.compile(r"[+-]?(([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]{1,3})?|inf|infinity|nan)", re.IGNORECASE)
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,7 @@ class EstimateInput:
     min_confidence: float
     refine: bool
     decode_ms: float
+    predicted_mb: float = 0.0  # the cost model's peak memory of this request (0: not predicted)
 
     @property
     def width(self) -> int:
@@ -262,13 +264,15 @@ def decode_estimate(
     max_detections: int,
     max_request_cost: int | None = None,
     catalogue_size: int | None = None,
+    admission: Admission | None = None,
 ) -> EstimateInput:
     """Validate and decode every part of an estimate request (CPU work: call it off the event loop).
 
     Every check before the image decode is linear in the part sizes, and the cost budget
-    (`request_cost` <= `max_request_cost`) is checked from the image headers, so an expensive
-    request is refused before any heavy work. `catalogue_size` (objects of the served model)
-    bounds the distinct objects and stands for "every object" in the budget.
+    (`request_cost` <= `max_request_cost`) and the served model's cost model (`admission`:
+    predicted time and memory, `service.cost`) are checked from the image headers, so an
+    expensive request is refused before any heavy work. `catalogue_size` (objects of the served
+    model) bounds the distinct objects and stands for "every object" in the budget.
 
     Raises:
         ApiError: 422 for a missing part or a wrong type, 400 for a part that cannot be used,
@@ -290,7 +294,9 @@ def decode_estimate(
     max_instances = parse_max_instances(parts["max_instances"], max_instances_cap) if "max_instances" in parts else 1
     min_confidence = parse_min_confidence(parts["min_confidence"]) if "min_confidence" in parts else 0.0
     refine = parse_refine(parts["refine"]) if "refine" in parts else False
-    if max_request_cost is not None:
+    predicted_mb = 0.0
+    if max_request_cost is not None or admission is not None:
+        max_request_cost = max_request_cost if max_request_cost is not None else 2**62
         header = read_header(parts["rgb"].data)  # None: decode_rgb below says what is wrong
         if header is not None and header.width * header.height <= max_image_pixels:  # else: invalid_rgb below
             n_objects = len(objects) if objects is not None else (catalogue_size or 1)
@@ -304,6 +310,9 @@ def decode_estimate(
                     f"{max_instances} instances), more than the server's budget of {max_request_cost:,}; "
                     "send fewer detections or objects, a lower max_instances or a smaller image",
                 )
+            if admission is not None:
+                shape = admission.shape(header.width * header.height, [ref for ref, _ in detections], objects, max_instances)
+                predicted_mb = admission.check(shape, f"{header.width}x{header.height}")
     rgb = decode_rgb(parts["rgb"].data, max_image_pixels)
     depth = decode_depth(parts["depth"].data, max_image_pixels)
     if rgb.shape[:2] != depth.shape:
@@ -321,6 +330,7 @@ def decode_estimate(
         min_confidence=min_confidence,
         refine=refine,
         decode_ms=(time.perf_counter() - start) * 1e3,
+        predicted_mb=predicted_mb,
     )
 
 

@@ -115,6 +115,7 @@ class Engine:
         self._model: LoadedModel | None = None
         self._admitted = 0
         self._uploading = 0
+        self._reserved_mb = 0.0  # predicted MiB of the running requests (reserve_memory)
         self._service_s: float | None = None  # moving average of an admitted request's time
         self._queue: asyncio.Queue[_Job] | None = None
         self._worker: asyncio.Task[None] | None = None
@@ -208,6 +209,27 @@ class Engine:
             yield
         finally:
             self._uploading -= 1
+
+    @contextlib.contextmanager
+    def reserve_memory(self, mebibytes: float) -> Iterator[None]:
+        """Hold `mebibytes` of `memory_budget_mb` (the request's predicted peak, `service.cost`)
+        while it runs; 503 overloaded when the budget has not that much left now (a request
+        that could never fit was refused at decode, 422 over_budget)."""
+        budget = self.settings.memory_budget_mb
+        if self._reserved_mb > 0 and self._reserved_mb + mebibytes > budget:
+            self.metrics.rejected.labels(reason="memory").inc()
+            raise overloaded(
+                f"the server's memory budget is taken ({self._reserved_mb:.0f} of {budget:.0f} MiB reserved by running requests; "
+                f"this one needs about {mebibytes:.0f}); retry after the Retry-After delay",
+                self.retry_after_s(),
+            )
+        self._reserved_mb += mebibytes
+        self.metrics.reserved_memory.set(self._reserved_mb)
+        try:
+            yield
+        finally:
+            self._reserved_mb -= mebibytes
+            self.metrics.reserved_memory.set(self._reserved_mb)
 
     @contextlib.contextmanager
     def admit(self) -> Iterator[None]:

@@ -16,6 +16,7 @@ import torch
 
 from fcgf6d.bundle import ModelBundle, load_bundle_from_store
 from fcgf6d.estimator import EstimatorConfig, PoseEstimator
+from fcgf6d.probes import PROBES_JSON, PROBES_TENSORS, Probe, read_probes
 from model_store import LATEST, ModelStore, NotFound, ResolvedVersion, parse_ref
 from service.logging import log_fields
 from service.model_cache import localize
@@ -99,6 +100,14 @@ def resolve_served(store: ModelStore, ref: str, fallback_latest: bool) -> tuple[
         return resolved, f"{ref} -> {resolved.version} (fallback to latest: {exc})"
 
 
+def _probes(store: ModelStore, resolved: ResolvedVersion, manifest: dict[str, Any]) -> tuple[list[Probe], int]:
+    """The version's probe poses (none for versions published before them), read after verify."""
+    if not (manifest.get("probes") or {}).get("count"):
+        return [], 0
+    tensors = store.load_tensors(resolved, PROBES_TENSORS, "cpu", verify=False)
+    return read_probes(tensors, store.read_json(resolved, PROBES_JSON, verify=False))
+
+
 def load_model(
     store: ModelStore,
     resolved: ResolvedVersion,
@@ -119,10 +128,11 @@ def load_model(
         # An s3:// store: download and verify into the local cache; the served ref stays `resolved`.
         source_store, source = localize(store, resolved)
         bundle = load_bundle_from_store(source_store, source, device)
+        probes, min_agreeing = _probes(source_store, source, bundle.manifest)
     except ValueError as exc:
         raise ValueError(f"{resolved.ref}: {exc}") from exc
     estimator = PoseEstimator(bundle, estimator_cfg)
-    warmup_ms = warm_up(estimator) if warmup else 0.0
+    warmup_ms = warm_up(estimator, probes=probes, min_agreeing=min_agreeing) if warmup else 0.0
     load_ms = (time.perf_counter() - start) * 1e3
     log.info(
         "model loaded",

@@ -57,6 +57,9 @@ class ServiceMetrics:
         )
         self.rejected = Counter("pose_rejected_requests_total", "Estimate requests refused with 503", ["reason"], registry=reg)
         self.ready = Gauge("pose_ready", "1 when a model is loaded and warmed up", registry=reg)
+        self.reserved_memory = Gauge(
+            "pose_reserved_memory_mebibytes", "Predicted peak memory of the running estimate requests (of memory_budget_mb)", registry=reg
+        )
         self.loop_lag = Histogram(
             "pose_event_loop_lag_seconds",
             "How late the event loop ran a timer it set (a stall delays every accept, parse and refusal)",
@@ -80,7 +83,7 @@ class ServiceMetrics:
             self.stage_duration.labels(stage=stage)
         for result in ("success", "failure"):
             self.reloads.labels(result=result)
-        for reason in ("not_ready", "overloaded", "request_timeout"):
+        for reason in ("not_ready", "overloaded", "request_timeout", "memory"):
             self.rejected.labels(reason=reason)
 
     def set_model(self, name: str, version: str, previous: tuple[str, str] | None) -> None:

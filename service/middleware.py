@@ -1,4 +1,4 @@
-"""ASGI middleware: request ids, access logs and request metrics; the request body size limit.
+"""ASGI middleware: request ids, access logs and request metrics; request size and time limits.
 
 Both are plain ASGI (not `BaseHTTPMiddleware`) so that bodies stream through untouched.
 """
@@ -6,6 +6,7 @@ Both are plain ASGI (not `BaseHTTPMiddleware`) so that bodies stream through unt
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import re
 import time
@@ -18,12 +19,13 @@ from service.errors import ApiError, error_body
 from service.logging import log_fields
 from service.metrics import ServiceMetrics
 
-__all__ = ["BodyLimitMiddleware", "RequestContextMiddleware", "REQUEST_ID_HEADER"]
+__all__ = ["BodyLimitMiddleware", "RequestContextMiddleware", "REQUEST_ID_HEADER", "SHUTTING_DOWN"]
 
 REQUEST_ID_HEADER = "x-request-id"
 _REQUEST_ID_RE = re.compile(r"[A-Za-z0-9._:@-]{1,128}")
 ESTIMATE_PATH = "/estimate"
 SHUTDOWN_RETRY_AFTER_S = 5  # another replica (or this one restarted) should answer by then
+SHUTTING_DOWN = "shutting_down"  # scope["state"] key: the server began a graceful shutdown (service.server)
 access_log = logging.getLogger("service.access")
 
 
@@ -122,26 +124,53 @@ class RequestContextMiddleware:
 
 
 class BodyLimitMiddleware:
-    """Refuses request bodies above `max_bytes` with a JSON 413.
+    """Request size and time limits of every route: headers, body size, body pace.
 
-    A declared Content-Length above the limit is refused without passing the body to the app;
-    otherwise the bytes are counted as they stream in (chunked uploads, or a lying
-    Content-Length), and the read that crosses the limit raises `ApiError(413)`, which the app's
-    handler answers. Either way the rest of the body is read and dropped first, up to twice the
-    limit in all: a server that closes its socket with unread data makes the kernel reset the
-    connection, and the client may then lose the 413 it was sent (seen in the suite on a busy
-    machine). Bigger bodies are cut off at that point.
+    - Request line and headers over `max_header_bytes`: a JSON 431 (h11's own limit applies only
+      to headers that arrive in pieces; 64 KiB in one read passed it).
+    - A declared Content-Length above `max_bytes` is refused without passing the body to the app;
+      otherwise the bytes are counted as they stream in (chunked uploads, or a lying
+      Content-Length), and the read that crosses the limit raises `ApiError(413)`, which the app's
+      handler answers. Either way the rest of the body is read and dropped first, up to twice the
+      limit in all: a server that closes its socket with unread data makes the kernel reset the
+      connection, and the client may then lose the 413 it was sent (seen in the suite on a busy
+      machine). Bigger bodies are cut off at that point.
+    - While a body is incomplete, no byte for `idle_timeout_s`, or the whole body taking over
+      `total_timeout_s`, ends the read: `ApiError(408 body_timeout)` inside the app, and the
+      drain of a refused body stops there. A client that declares a body and sends nothing
+      holds its socket for `idle_timeout_s`, not for ever.
+    - A body still arriving when the server begins a graceful shutdown is answered 503
+      shutting_down at once (a client that reads while it sends sees it now), and the rest of
+      the body is then read and dropped before the connection closes (one that reads only after
+      sending sees it when it is done, within the shutdown grace), instead of a reset.
     """
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int, idle_timeout_s: float, total_timeout_s: float, max_header_bytes: int) -> None:
         self.app = app
         self.max_bytes = max_bytes
         self.drain_bytes = 2 * max_bytes
+        self.idle_timeout_s = idle_timeout_s
+        self.total_timeout_s = total_timeout_s
+        self.max_header_bytes = max_header_bytes
 
-    async def _drain(self, receive: Receive, received: int) -> None:
-        """Read and drop the rest of the body until it ends or `drain_bytes` have come in all."""
+    def _body_timeout(self, whole: bool) -> ApiError:
+        why = f"took over {self.total_timeout_s:g} s in all" if whole else f"sent nothing for {self.idle_timeout_s:g} s"
+        return ApiError(408, "body_timeout", f"the request body {why}; send it faster or smaller", {"Connection": "close"})
+
+    async def _next(self, receive: Receive, deadline: float) -> Message:
+        """The next body message, within the idle and total deadlines (408 body_timeout past one)."""
+        loop = asyncio.get_running_loop()
+        wait = min(self.idle_timeout_s, deadline - loop.time())
+        try:
+            return await asyncio.wait_for(receive(), max(wait, 0.0))
+        except asyncio.TimeoutError:
+            raise self._body_timeout(whole=loop.time() >= deadline) from None
+
+    async def _drain(self, receive: Receive, received: int, deadline: float) -> None:
+        """Read and drop the rest of the body until it ends, `drain_bytes` have come in all, or
+        the client goes quiet (ApiError 408 from `_next`)."""
         while received <= self.drain_bytes:
-            message = await receive()
+            message = await self._next(receive, deadline)
             if message["type"] != "http.request":
                 return
             received += len(message.get("body", b""))
@@ -156,27 +185,61 @@ class BodyLimitMiddleware:
             "send smaller images (e.g. PNG-compressed, or JPEG for rgb)",
         )
 
+    def _header_bytes(self, scope: Scope) -> int:
+        """The request line and headers as sent (h11 keeps them without the CRLFs)."""
+        line = len(scope["method"]) + len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"") + 12
+        return line + sum(len(k) + len(v) + 4 for k, v in scope.get("headers", ())) + 2
+
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        close = [(b"connection", b"close")]
+        if (size := self._header_bytes(scope)) > self.max_header_bytes:
+            message = f"the request line and headers are {size} bytes, more than this server's limit of {self.max_header_bytes}"
+            await _send_json(send, 431, error_body("headers_too_large", message), close)
+            return
+        deadline = asyncio.get_running_loop().time() + self.total_timeout_s
         declared = _header(scope, b"content-length")
         if declared is not None and declared.strip().isdigit() and int(declared) > self.max_bytes:
             error = self._too_large(declared.strip())
-            await self._drain(receive, 0)
-            await _send_json(send, error.status, error.body(), [(b"connection", b"close")])
+            with contextlib.suppress(ApiError):  # a client that stops sending gets its 413 now
+                await self._drain(receive, 0, deadline)
+            await _send_json(send, error.status, error.body(), close)
             return
         received = 0
+        body_done = drain_before_close = False
 
-        async def counting_receive() -> Message:
-            nonlocal received
-            message = await receive()
-            if message["type"] == "http.request":
-                received += len(message.get("body", b""))
-                if received > self.max_bytes:
-                    if message.get("more_body", False):
-                        await self._drain(receive, received)
-                    raise self._too_large(f"over {received}")
+        async def limited_receive() -> Message:
+            nonlocal received, body_done, drain_before_close
+            if body_done:  # after the body: http.disconnect, whenever it comes
+                return await receive()
+            message = await self._next(receive, deadline)
+            if message["type"] != "http.request":
+                return message
+            body_done = not message.get("more_body", False)
+            received += len(message.get("body", b""))
+            if received > self.max_bytes:
+                if not body_done:
+                    with contextlib.suppress(ApiError):
+                        await self._drain(receive, received, deadline)
+                raise self._too_large(f"over {received}")
+            if not body_done and scope.get("state", {}).get(SHUTTING_DOWN):
+                drain_before_close = True
+                raise ApiError(
+                    503,
+                    "shutting_down",
+                    "the server is shutting down; retry after the Retry-After delay (another replica may answer)",
+                    {"Retry-After": str(SHUTDOWN_RETRY_AFTER_S), "Connection": "close"},
+                )
             return message
 
-        await self.app(scope, counting_receive, send)
+        async def draining_send(message: Message) -> None:
+            if drain_before_close and message["type"] == "http.response.body" and not message.get("more_body", False):
+                await send({**message, "more_body": True})  # the whole answer (Content-Length), not yet its end
+                with contextlib.suppress(ApiError):
+                    await self._drain(receive, received, deadline)
+                message = {"type": "http.response.body", "body": b"", "more_body": False}
+            await send(message)
+
+        await self.app(scope, limited_receive, draining_send)

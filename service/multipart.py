@@ -6,7 +6,6 @@ system (the body size is already bounded by `BodyLimitMiddleware`, so memory is 
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
@@ -15,7 +14,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 
 from service.errors import ApiError
 
-__all__ = ["FormPart", "is_multipart", "multipart_boundary", "read_multipart", "timed_chunks"]
+__all__ = ["FormPart", "is_multipart", "multipart_boundary", "read_multipart"]
 
 MAX_PARTS = 32
 
@@ -124,27 +123,3 @@ async def read_multipart(chunks: AsyncIterator[bytes], content_type: str) -> dic
     if not collector.finished:
         raise ApiError(400, "invalid_multipart", "the multipart body ends before its closing boundary")
     return collector.parts
-
-
-async def timed_chunks(chunks: AsyncIterator[bytes], chunk_timeout_s: float, total_timeout_s: float) -> AsyncIterator[bytes]:
-    """`chunks`, but a gap over `chunk_timeout_s` between two chunks, or a body that takes over
-    `total_timeout_s` in all, ends the read with 408 body_timeout (a slow uploader costs a socket
-    for a bounded time, never a worker).
-
-    Raises:
-        ApiError: 408 body_timeout (with Connection: close).
-    """
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + total_timeout_s
-    iterator = chunks.__aiter__()
-    while True:
-        wait = min(chunk_timeout_s, deadline - loop.time())
-        try:
-            chunk = await asyncio.wait_for(iterator.__anext__(), max(wait, 0.0))
-        except StopAsyncIteration:
-            return
-        except asyncio.TimeoutError:
-            whole = loop.time() >= deadline
-            why = f"took over {total_timeout_s:g} s in all" if whole else f"sent nothing for {chunk_timeout_s:g} s"
-            raise ApiError(408, "body_timeout", f"the request body {why}; send it faster or smaller", {"Connection": "close"}) from None
-        yield chunk

@@ -6,9 +6,10 @@
 uvicorn closes idle keep-alive connections (`timeout_keep_alive`) but not a connection that
 never completes its request headers: a client that connects and sends nothing, or one header
 byte a second, would hold a socket forever. `HeaderTimeoutH11Protocol` closes those after
-`header_timeout_s`. `limit_concurrency` bounds open connections plus running requests (uvicorn
-answers its own plain-text 503 above it), `h11_max_incomplete_event_size` the request line and
-headers.
+`header_timeout_s`; a body that stalls is `service.middleware.BodyLimitMiddleware`'s.
+`limit_concurrency` bounds open connections plus running requests (uvicorn answers its own
+plain-text 503 above it; probes are exempt), `h11_max_incomplete_event_size` the request line and
+headers while they arrive in pieces (the middleware checks their whole size).
 """
 
 from __future__ import annotations
@@ -16,23 +17,46 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
+import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from service.middleware import SHUTTING_DOWN
 from service.settings import Settings
 
-__all__ = ["HeaderTimeoutH11Protocol", "header_timeout_protocol", "uvicorn_config"]
+__all__ = ["HeaderTimeoutH11Protocol", "PROBE_PATHS", "header_timeout_protocol", "uvicorn_config"]
+
+PROBE_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})
+SHUTDOWN_DRAIN_S = 3.0  # the end of the shutdown grace kept for answering uploads still in flight
 
 
 class HeaderTimeoutH11Protocol(H11Protocol):
     """h11 protocol that closes a connection whose request headers are not complete
-    `header_timeout_s` after it connected or after the first byte of its next request."""
+    `header_timeout_s` after it connected or after the first byte of its next request.
+
+    Probes (`GET`/`HEAD` of `PROBE_PATHS`) are exempt from `limit_concurrency`: they cost
+    microseconds, and a liveness probe that got uvicorn's 503 while clients held every
+    connection would have the orchestrator restart a healthy pod.
+    """
 
     header_timeout_s: float = 10.0
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self._limit_concurrency: int | None = None
         super().__init__(*args, **kwargs)
         self._header_timer: asyncio.TimerHandle | None = None
+
+    # uvicorn reads `self.limit_concurrency` right after it set `self.scope` for a new request.
+    @property  # type: ignore[override]
+    def limit_concurrency(self) -> int | None:
+        scope = getattr(self, "scope", None)
+        if scope is not None and scope.get("path") in PROBE_PATHS and scope.get("method") in ("GET", "HEAD"):
+            return None
+        return self._limit_concurrency
+
+    @limit_concurrency.setter
+    def limit_concurrency(self, value: int | None) -> None:
+        self._limit_concurrency = value
 
     def _awaiting_headers(self) -> bool:
         return self.cycle is None or self.cycle.response_complete
@@ -61,6 +85,23 @@ class HeaderTimeoutH11Protocol(H11Protocol):
         super().data_received(data)
         if not self._awaiting_headers():
             self._disarm()
+
+    def shutdown(self) -> None:
+        """Graceful shutdown starts. A request whose body is still arriving may finish it and be
+        answered as usual; if it is still arriving `SHUTDOWN_DRAIN_S` before the grace ends, it
+        is told so (its receive wakes with `scope["state"]["shutting_down"]`): the middleware
+        answers it 503 shutting_down and reads the rest of its body meanwhile, so that a client
+        that reads only after sending gets the answer instead of a reset when the process ends."""
+        cycle = self.cycle
+        if cycle is not None and not cycle.response_complete and self.conn.their_state is h11.SEND_BODY:
+            grace = float(self.config.timeout_graceful_shutdown or 0)
+            self.loop.call_later(max(0.0, grace - min(SHUTDOWN_DRAIN_S, grace / 2)), self._tell_shutting_down, cycle)
+        super().shutdown()
+
+    def _tell_shutting_down(self, cycle: Any) -> None:
+        if cycle is self.cycle and not cycle.response_complete and self.conn.their_state is h11.SEND_BODY:
+            cycle.scope.setdefault("state", {})[SHUTTING_DOWN] = True
+            cycle.message_event.set()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm()

@@ -14,6 +14,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from fcgf6d.estimator import EstimatorConfig
+from service.cost import CostModel
 
 __all__ = ["MIB", "Settings", "admin_token", "parse_cli"]
 
@@ -57,6 +58,21 @@ class Settings(BaseSettings):
         ge=1,
         description="work budget of one request: pixels x searches (detections + objects) x max_instances; 422 over_budget above",
     )
+    admission_model: bool = Field(
+        True, description="refuse requests the cost model predicts past request_timeout_s or their memory share (422 over_budget)"
+    )
+    memory_budget_mb: float = Field(
+        1700.0,
+        gt=0,
+        description="peak memory the running requests may add in all, predicted by the cost model (MiB); 422 above it, 503 while it is taken",
+    )
+    admission_time_share: float = Field(
+        0.75,
+        gt=0,
+        le=1,
+        description="a request predicted (alone, idle) past this share of request_timeout_s is refused: the rest is for queueing",
+    )
+    cost: CostModel = Field(default_factory=CostModel, description="time and memory per unit of work (service.cost)")
     queue_size: int = Field(
         8, ge=1, description="estimate requests admitted at once after their body arrived (decoding, queued or solving); 503 above"
     )

@@ -2,15 +2,19 @@
 
 The first pass through the scene network builds kernel maps and allocates device memory; doing
 it before /readyz turns 200 keeps that cost off the first client request, and it proves that the
-loaded version actually runs (a version whose warm-up fails is refused).
+loaded version actually runs (a version whose warm-up fails is refused) and, with the version's
+probe poses, that it answers what it answered when it was published.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
 from fcgf6d.estimator import EstimateResult, Frame, PoseEstimator
 from fcgf6d.geometry import intrinsics_matrix
+from fcgf6d.probes import Probe, probe_disagreements
 
 __all__ = ["WarmupError", "synthetic_frame", "warm_up"]
 
@@ -57,18 +61,28 @@ def _check(result: EstimateResult) -> None:
             raise WarmupError(f"warm-up confidence {pose.confidence} is outside [0, 1]")
 
 
-def warm_up(estimator: PoseEstimator, seed: int = 0) -> float:
-    """Run the synthetic frame through the estimator (network and one object's registration).
+def warm_up(estimator: PoseEstimator, seed: int = 0, probes: list[Probe] | None = None, min_agreeing: int = 0) -> float:
+    """Run the synthetic frame through the estimator (network and one object's registration),
+    then the version's probes (`fcgf6d.probes`), of which `min_agreeing` must agree.
 
     Returns:
         The warm-up time in ms.
 
     Raises:
-        WarmupError: the result is unusable; any exception of the estimator propagates.
+        WarmupError: the result is unusable, or fewer probes agree than `min_agreeing`; any
+            exception of the estimator propagates.
     """
+    start = time.perf_counter()
     objects = sorted(estimator.bundle.objects)
     if not objects:
         raise WarmupError("the model has no objects")
     result = estimator.estimate(synthetic_frame(seed=seed), objects=objects[:1], max_instances=1)
     _check(result)
-    return float(result.timings_ms.get("total", 0.0))
+    if probes:
+        problems = probe_disagreements(estimator, probes)
+        if len(probes) - len(problems) < min_agreeing:
+            raise WarmupError(
+                f"{len(problems)} of {len(probes)} probe poses disagree with what the version answered at publish time "
+                f"(at least {min_agreeing} must agree): {'; '.join(problems)}; its networks or object cache do not belong together"
+            )
+    return (time.perf_counter() - start) * 1e3

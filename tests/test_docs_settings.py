@@ -44,8 +44,8 @@ def _documented(default: object, cell: str) -> bool:
 def test_every_setting_has_a_row_with_its_flag_and_variable() -> None:
     rows = _rows()
     for name in Settings.model_fields:
-        if name == "estimator":
-            assert "POSE_ESTIMATOR__..." in DOC.read_text()
+        if name in ("estimator", "cost"):  # nested models: one row for their fields
+            assert f"POSE_{name.upper()}__" in DOC.read_text(), f"docs/service.md has no row for POSE_{name.upper()}__*"
             continue
         env = f"POSE_{name.upper()}"
         assert env in rows, f"docs/service.md has no row for {env}"

@@ -369,7 +369,7 @@ HOSTILE_PARTS = [
     ({"depth_scale": "1_0"}, 422, "invalid_part_type"),
     ({"min_confidence": "0.\u0665"}, 422, "invalid_part_type"),
     ({"min_confidence": "nan"}, 422, "invalid_part_type"),
-    ({"depth_scale": "infinity"}, 422, "invalid_part_type"),
+    ({"depth_scale": "infinity"}, 400, "invalid_depth_scale"),
 ]
 
 

@@ -220,7 +220,8 @@ def test_overloaded_queue_answers_503(live_server, model_store_root, rendered_fr
 
 
 def test_request_timeout_answers_503(live_server, model_store_root, rendered_frames):
-    with live_server(model_store=model_store_root, request_timeout_s=0.001, warmup=False, reload_poll_s=0) as server:
+    # Without the cost model: it would refuse the request up front (422 over_budget), as it should.
+    with live_server(model_store=model_store_root, request_timeout_s=0.001, warmup=False, reload_poll_s=0, admission_model=False) as server:
         response = httpx.post(f"{server.url}/estimate", files=rendered_frames[0].parts(), timeout=60)
         _assert_error(response, 503, "request_timeout")
         assert int(response.headers["retry-after"]) >= 2  # retry_after_s at least

@@ -136,12 +136,15 @@ def publish_networks(
     estimator: dict[str, Any] | None = None,
     confidence: dict[str, Any] | None = None,
     eval_priors: tuple[str, ...] | None = None,
+    probes: int = 3,
 ) -> int:
     """Compute the object cache, optionally calibrate and evaluate, and publish a new version.
 
     confidence: a ready `confidence` section (`python -m training.calibrate --json`) instead of
         calibrating on `calib_split`. eval_priors: the priors the held-out metrics are measured
         with (default: `prior`); the first one's are `metrics.summary`, all of them `metrics.by_prior`.
+    probes: probe poses stored with the version (`fcgf6d.probes`; the service's warm-up must
+        reproduce them); 0 for none.
     """
     objects = build_object_cache(object_net, catalogue, preprocess, seed=seed)
     files = bundle_files(scene_net, object_net, objects)
@@ -164,7 +167,7 @@ def publish_networks(
         for part in (confidence, confidence.get("ranking") or {"model": confidence["model"]}):
             ConfidenceModel.model_validate(part["model"])
         manifest["confidence"] = confidence
-    if calib_split or eval_split:
+    if calib_split or eval_split or probes:
         from safetensors.torch import load as load_safetensors
 
         bundle = load_bundle(
@@ -188,6 +191,18 @@ def publish_networks(
                 by_prior[p] = {"summary": report.summary, "per_object": report.rows}
             first = next(iter(by_prior))
             manifest["metrics"] = {"split": str(eval_split), "prior": first, **by_prior[first], "by_prior": by_prior}
+        if probes:
+            from fcgf6d.probes import probe_files
+            from training.probes import PROBE_SEED, choose_probes, min_agreeing
+
+            chosen = choose_probes(bundle, catalogue, probes)
+            if chosen:
+                files.update(probe_files(chosen, min_agreeing(len(chosen))))
+            manifest["probes"] = {"count": len(chosen), "seed": PROBE_SEED, "min_agreeing": min_agreeing(len(chosen)) if chosen else 0}
+            print(
+                f"probes: {len(chosen)} ({', '.join(bundle.objects[p.object_id].name for p in chosen) or 'none posed right'})",
+                file=sys.stderr,
+            )
     version = store.publish(name, files, _json_safe(manifest))
     if promote:
         store.promote(name, version, promote)
@@ -249,6 +264,7 @@ def publish_version(
     models_dir: str | Path,
     store: ModelStore,
     name: str,
+    carry_metrics: bool = False,
     **kwargs: Any,
 ) -> int:
     """Republish the networks of version `ref` of `source` (verified first) as a new version of
@@ -256,9 +272,14 @@ def publish_version(
     read as `load_bundle` serves them), with the manifest's `training` record carried over plus
     `republished_from`. The object cache is recomputed with the same seed.
 
+    carry_metrics: keep the source's held-out metrics, confidence section and estimator
+        settings instead of measuring them again (e.g. to add probe poses): refused with other
+        estimator settings, a confidence or a split to calibrate or evaluate on.
+
     Raises:
         model_store.ModelStoreError: `ref` does not resolve or fails verification.
-        ValueError: the weights do not fit the manifest's network.
+        ValueError: the weights do not fit the manifest's network; `carry_metrics` with
+            settings that would change what the metrics measured.
     """
     from fcgf6d.nets import FeaturePair
     from fcgf6d.objects import LMO_NAMES, load_catalogue
@@ -273,6 +294,15 @@ def publish_version(
     model.eval()
     catalogue = load_catalogue(models_dir, names=LMO_NAMES, object_ids=cfg.data.object_ids)
     training = {**(manifest.get("training") or {}), "republished_from": f"{manifest['name']}@{manifest['version']}"}
+    extra: dict[str, Any] = {"training": training}
+    if carry_metrics:
+        changed = [k for k in ("calib_split", "eval_split", "confidence") if kwargs.get(k)]
+        if kwargs.get("estimator") not in (None, {}, manifest.get("estimator") or {}):
+            changed.append("estimator")
+        if changed:
+            raise ValueError(f"carry_metrics keeps {ref}'s metrics, confidence and settings; {changed} would change them")
+        kwargs = {**kwargs, "estimator": manifest.get("estimator") or {}, "confidence": manifest.get("confidence")}
+        extra["metrics"] = manifest.get("metrics") or {}
     return publish_networks(
         store,
         name,
@@ -283,7 +313,7 @@ def publish_version(
         catalogue,
         train_config=manifest["config"],
         seed=int(manifest.get("seed", cfg.seed)),
-        extra={"training": training},
+        extra=extra,
         **kwargs,
     )
 
@@ -312,6 +342,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--train-command", default=None, help="the command that trained the run (recorded in the manifest)")
     parser.add_argument("--estimator", default="{}", help="tuned estimator settings, JSON, e.g. '{\"matching_top_k\": 8}'")
+    parser.add_argument("--probes", type=int, default=3, help="probe poses the service's warm-up must reproduce (0: none)")
+    parser.add_argument(
+        "--carry-metrics",
+        action="store_true",
+        help="with --from-version: keep its metrics, confidence and estimator settings (same networks, same answers)",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -331,9 +367,12 @@ def main(argv: list[str] | None = None) -> int:
         estimator=estimator,
         eval_priors=tuple(args.eval_prior) if args.eval_prior else None,
         confidence=json.loads(Path(args.confidence).read_text()) if args.confidence else None,
+        probes=args.probes,
         command="python -m training.publish " + shlex.join(sys.argv[1:] if argv is None else argv),
     )
     if args.run:
+        if args.carry_metrics:
+            parser.error("--carry-metrics goes with --from-version")
         version = publish_run(args.run, args.models, store, args.name, train_command=args.train_command, **common)
     else:
         if args.train_command:
@@ -344,7 +383,10 @@ def main(argv: list[str] | None = None) -> int:
             store.resolve(args.from_version)
         except ModelStoreError as exc:
             parser.error(f"--from-version: {exc}")
-        version = publish_version(store, args.from_version, args.models, store, args.name, **common)
+        try:
+            version = publish_version(store, args.from_version, args.models, store, args.name, carry_metrics=args.carry_metrics, **common)
+        except ValueError as exc:
+            parser.error(str(exc))
     manifest = store.read_manifest(f"{args.name}@{version}")
     print(f"published {args.name}@{version} to {store.root}" + (f", promoted to {args.promote}" if args.promote else ""))
     if manifest.get("metrics"):
