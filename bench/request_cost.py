@@ -65,11 +65,13 @@ def measure(url: str, pid: int, parts: dict, clients: int = 1) -> dict:
     sampler = RssSampler(pid, period_s=0.02)
     sampler.start()
     time.sleep(0.1)
-    statuses: list[int] = []
+    statuses: list[str] = []
     start = time.perf_counter()
 
     def send() -> None:
-        statuses.append(httpx.post(f"{url}/estimate", files=parts, timeout=600).status_code)
+        response = httpx.post(f"{url}/estimate", files=parts, timeout=600)
+        code = response.json().get("error", {}).get("code") if response.status_code != 200 else None
+        statuses.append(f"{response.status_code} {code}" if code else str(response.status_code))
 
     threads = [threading.Thread(target=send) for _ in range(clients)]
     for t in threads:
@@ -78,7 +80,8 @@ def measure(url: str, pid: int, parts: dict, clients: int = 1) -> dict:
         t.join()
     wall = time.perf_counter() - start
     time.sleep(0.1)
-    return {"wall_s": wall, "peak_rss_mb": sampler.stop() / 2**20, "statuses": ",".join(map(str, sorted(set(statuses))))}
+    counts = {status: statuses.count(status) for status in sorted(set(statuses))}
+    return {"wall_s": wall, "peak_rss_mb": sampler.stop() / 2**20, "statuses": ", ".join(f"{n} x {s}" for s, n in counts.items())}
 
 
 CASES = [  # (size, boxes, objects without a box, max_instances)

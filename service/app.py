@@ -346,7 +346,7 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             catalogue_size=len(model.bundle.objects),
             admission=_admission(model) if settings.admission_model else None,
         )
-        with engine.reserve_memory(decoded.predicted_mb):
+        with engine.reserve(decoded.predicted_mb, decoded.predicted_s):
             outcome = await engine.estimate(decoded, cancel)
         poses, not_found = _poses(outcome)
         timings = {"decode": decoded.decode_ms, **outcome.timings_ms}

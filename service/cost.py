@@ -11,8 +11,9 @@ model"):
 `CostModel` turns that work and the image size into seconds and MiB with coefficients fitted on
 measurements (`bench/request_cost.py`, the 2-core development CPU); `admit` refuses a request
 predicted to exceed the request timeout or the whole memory budget with 422 over_budget; the
-engine then holds the predicted MiB while the request runs (`Engine.reserve_memory`: 503 while
-the budget is taken), so that the running requests never add more than the budget together.
+engine then holds the predicted MiB and seconds while the request runs (`Engine.reserve`: 503
+while they do not fit beside the running requests'), so that the running requests never add more
+than the memory budget together, nor more work than they can finish in time.
 """
 
 from __future__ import annotations
@@ -109,8 +110,8 @@ class Admission:
         free = tuple(self.proposals_of(i, instances) for i in dict.fromkeys(known) if i not in with_box)
         return RequestShape(pixels=pixels, boxes=len(boxed), free_proposals=free, instances=instances)
 
-    def check(self, shape: RequestShape, size: str) -> float:
-        """The predicted peak MiB of `shape` (what the request reserves while it runs).
+    def check(self, shape: RequestShape, size: str) -> tuple[float, float]:
+        """The predicted (peak MiB, seconds) of `shape` (what the request reserves while it runs).
 
         Raises:
             ApiError: 422 over_budget when it is predicted past the time or the memory limit.
@@ -134,4 +135,4 @@ class Admission:
                 "over_budget",
                 f"{what} would need about {mebibytes:.0f} MiB, more than this server's memory budget of {self.mebibytes_limit:.0f} MiB; {advice}",
             )
-        return mebibytes
+        return mebibytes, seconds

@@ -61,7 +61,8 @@ class EstimateInput:
     min_confidence: float
     refine: bool
     decode_ms: float
-    predicted_mb: float = 0.0  # the cost model's peak memory of this request (0: not predicted)
+    predicted_mb: float = 0.0  # the cost model's peak memory (MiB) and time (s) of this request (0: not predicted)
+    predicted_s: float = 0.0
 
     @property
     def width(self) -> int:
@@ -294,7 +295,7 @@ def decode_estimate(
     max_instances = parse_max_instances(parts["max_instances"], max_instances_cap) if "max_instances" in parts else 1
     min_confidence = parse_min_confidence(parts["min_confidence"]) if "min_confidence" in parts else 0.0
     refine = parse_refine(parts["refine"]) if "refine" in parts else False
-    predicted_mb = 0.0
+    predicted_mb = predicted_s = 0.0
     if max_request_cost is not None or admission is not None:
         max_request_cost = max_request_cost if max_request_cost is not None else 2**62
         header = read_header(parts["rgb"].data)  # None: decode_rgb below says what is wrong
@@ -312,7 +313,7 @@ def decode_estimate(
                 )
             if admission is not None:
                 shape = admission.shape(header.width * header.height, [ref for ref, _ in detections], objects, max_instances)
-                predicted_mb = admission.check(shape, f"{header.width}x{header.height}")
+                predicted_mb, predicted_s = admission.check(shape, f"{header.width}x{header.height}")
     rgb = decode_rgb(parts["rgb"].data, max_image_pixels)
     depth = decode_depth(parts["depth"].data, max_image_pixels)
     if rgb.shape[:2] != depth.shape:
@@ -331,6 +332,7 @@ def decode_estimate(
         refine=refine,
         decode_ms=(time.perf_counter() - start) * 1e3,
         predicted_mb=predicted_mb,
+        predicted_s=predicted_s,
     )
 
 

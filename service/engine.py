@@ -115,7 +115,8 @@ class Engine:
         self._model: LoadedModel | None = None
         self._admitted = 0
         self._uploading = 0
-        self._reserved_mb = 0.0  # predicted MiB of the running requests (reserve_memory)
+        self._reserved_mb = 0.0  # predicted MiB and seconds of the running requests (reserve)
+        self._reserved_s = 0.0
         self._service_s: float | None = None  # moving average of an admitted request's time
         self._queue: asyncio.Queue[_Job] | None = None
         self._worker: asyncio.Task[None] | None = None
@@ -211,24 +212,36 @@ class Engine:
             self._uploading -= 1
 
     @contextlib.contextmanager
-    def reserve_memory(self, mebibytes: float) -> Iterator[None]:
-        """Hold `mebibytes` of `memory_budget_mb` (the request's predicted peak, `service.cost`)
-        while it runs; 503 overloaded when the budget has not that much left now (a request
-        that could never fit was refused at decode, 422 over_budget)."""
-        budget = self.settings.memory_budget_mb
-        if self._reserved_mb > 0 and self._reserved_mb + mebibytes > budget:
-            self.metrics.rejected.labels(reason="memory").inc()
+    def reserve(self, mebibytes: float, seconds: float) -> Iterator[None]:
+        """Hold the request's predicted peak memory and time (`service.cost`) while it runs.
+
+        503 overloaded when the running requests have not left that much: memory beyond
+        `memory_budget_mb`, or time beyond `admission_time_share` x `request_timeout_s` (one
+        request alone already keeps both cores busy, so the running requests' predicted seconds
+        add up). A request alone is never refused here: one that could never fit got 422
+        over_budget at decode.
+        """
+        s = self.settings
+        time_limit = s.admission_time_share * s.request_timeout_s
+        if self._reserved_mb > 0 and self._reserved_mb + mebibytes > s.memory_budget_mb:
+            why = f"memory budget is taken ({self._reserved_mb:.0f} of {s.memory_budget_mb:.0f} MiB reserved; this request needs about {mebibytes:.0f})"
+        elif self._reserved_s > 0 and self._reserved_s + seconds > time_limit:
+            why = f"running requests need about {self._reserved_s:.1f} s more; with this one's {seconds:.1f} s it would not finish in time"
+        else:
+            why = ""
+        if why:
+            self.metrics.rejected.labels(reason="budget").inc()
             raise overloaded(
-                f"the server's memory budget is taken ({self._reserved_mb:.0f} of {budget:.0f} MiB reserved by running requests; "
-                f"this one needs about {mebibytes:.0f}); retry after the Retry-After delay",
-                self.retry_after_s(),
+                f"the server's {why}; retry after the Retry-After delay", max(self.retry_after_s(), math.ceil(self._reserved_s))
             )
         self._reserved_mb += mebibytes
+        self._reserved_s += seconds
         self.metrics.reserved_memory.set(self._reserved_mb)
         try:
             yield
         finally:
             self._reserved_mb -= mebibytes
+            self._reserved_s -= seconds
             self.metrics.reserved_memory.set(self._reserved_mb)
 
     @contextlib.contextmanager

@@ -83,7 +83,7 @@ class ServiceMetrics:
             self.stage_duration.labels(stage=stage)
         for result in ("success", "failure"):
             self.reloads.labels(result=result)
-        for reason in ("not_ready", "overloaded", "request_timeout", "memory"):
+        for reason in ("not_ready", "overloaded", "request_timeout", "budget"):
             self.rejected.labels(reason=reason)
 
     def set_model(self, name: str, version: str, previous: tuple[str, str] | None) -> None:

@@ -259,3 +259,16 @@ def test_load_bench_against_a_server_it_starts(tmp_path: Path) -> None:
     assert records[0]["params"]["clients"] == 1 and records[0]["params"]["model"].startswith("lmo@")
     # Two clients in two processes: both levels measured, each request counted once.
     assert {r["params"]["clients"] for r in records} == {1, 2} and {r["params"]["client_processes"] for r in records} == {2}
+
+
+def test_request_cost_bench_measures_each_case_on_a_fresh_server(tmp_path: Path) -> None:
+    # Cases 0 and 4 (one object without a box; one box) and 2 clients at once of one box.
+    records = _run_bench(
+        "request_cost.py", "--cases", "0,4", "--concurrent", "2", "--concurrent-case", "1,0,1", out=tmp_path / "c.json", timeout=600
+    )
+    walls = _by_metric(records, "wall_s")
+    assert len(walls) == 3 and all(r["value"] > 0 for r in walls)
+    extra = _by_metric(records, "extra_rss_mb")
+    assert len(extra) == 2 and all(r["value"] > 0 for r in extra)  # a request adds memory above idle
+    assert {(r["params"]["boxes"], r["params"]["free_objects"]) for r in extra} == {(0, 1), (1, 0)}
+    assert _by_metric(records, "peak_rss_mb")[0]["value"] > 300  # the server's model and torch

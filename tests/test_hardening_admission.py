@@ -57,6 +57,23 @@ def test_running_requests_never_reserve_more_than_the_memory_budget(model_store_
         assert answers and answers[0].status_code == 200, answers
         assert server.engine._reserved_mb == 0
         metrics = server.metrics()
-        assert metrics[("pose_rejected_requests_total", (("reason", "memory"),))] == 1
+        assert metrics[("pose_rejected_requests_total", (("reason", "budget"),))] == 1
         assert metrics[("pose_reserved_memory_mebibytes", ())] == 0
         _normal(server, frame)
+
+
+def test_running_requests_never_reserve_more_work_than_they_can_finish_in_time(model_store_root, rendered_frames):
+    frame = rendered_frames[0]
+    heavy = _heavy_parts(frame)  # 8 crops: 0.077 Mpx x 3.73 + 8 x 0.121 = 1.26 s predicted
+    answers: list[httpx.Response] = []
+    # 0.75 x 2.4 s = 1.8 s: one heavy request fits, two do not.
+    with hardened_server(model_store=model_store_root, request_timeout_s=2.4, queue_size=4, **_heavy_settings()) as (server, _):
+        first = threading.Thread(target=lambda: answers.append(httpx.post(f"{server.url}/estimate", files=heavy, timeout=120)))
+        first.start()
+        server.wait_for(lambda: server.engine._reserved_s > 0, 30, "the first request to reserve its time")
+        second = httpx.post(f"{server.url}/estimate", files=heavy, timeout=120)
+        _error(second, 503, "overloaded")
+        assert "would not finish in time" in second.json()["error"]["message"], second.text
+        first.join(timeout=120)
+        assert answers and answers[0].status_code in (200, 503), answers  # the first ran (it may run past 2.4 s)
+        assert server.engine._reserved_s == 0 and server.engine._reserved_mb == 0
