@@ -164,7 +164,8 @@ def load_catalogue(
     """Load every ``obj_<id>.ply`` of a BOP models folder (or only ``object_ids``), sorted by id.
 
     Symmetries are read from ``<models_dir>/../models_eval/models_info.json`` when it exists.
-    ``names`` maps ids to names (e.g. `LMO_NAMES`); unnamed objects are called ``obj_<id:06d>``.
+    ``names`` maps ids to names (e.g. `LMO_NAMES`); an object it does not name takes the ``name``
+    field of its models_info.json entry, else ``obj_<id:06d>``.
     """
     models_dir = Path(models_dir)
     info_path = models_dir / "models_info.json"
@@ -182,7 +183,8 @@ def load_catalogue(
     for obj_id in wanted:
         if obj_id not in info:
             raise ValueError(f"{info_path}: no entry for object {obj_id}")
-        objects.append(load_object(found[obj_id], obj_id, info[obj_id], (names or {}).get(obj_id), sym_info.get(obj_id, {})))
+        name = (names or {}).get(obj_id) or info[obj_id].get("name")
+        objects.append(load_object(found[obj_id], obj_id, info[obj_id], name, sym_info.get(obj_id, {})))
     return objects
 
 

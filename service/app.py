@@ -188,7 +188,8 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
 
     @app.get("/readyz", response_model=ReadyResponse, responses={503: {"model": ErrorResponse}}, tags=["probes"])
     async def readyz() -> ReadyResponse:
-        return ReadyResponse(ready=True, model=_model_ref(engine.require_model()))
+        model = engine.require_model()
+        return ReadyResponse(ready=True, model=_model_ref(model), calibrated=model.calibrated)
 
     @app.get("/metrics", tags=["probes"], response_class=Response)
     async def metrics_endpoint() -> Response:
@@ -209,6 +210,7 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             preprocess=model.bundle.preprocess.model_dump(mode="json"),
             network=model.bundle.network.model_dump(mode="json"),
             confidence=manifest.get("confidence"),
+            calibrated=model.calibrated,
             loaded_at=model.loaded_at,
             load_ms=round(model.load_ms, 1),
         )
@@ -336,6 +338,7 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             poses=poses,
             not_found=not_found,
             timings_ms=Timings(**{k: round(v, 3) if isinstance(v, float) else v for k, v in timings.items()}),
+            calibrated=None if outcome.model.calibrated else False,  # present only when false: calibrated answers are unchanged
         )
 
     # Outermost last: the request context (ids, logs, metrics) wraps the body limit.

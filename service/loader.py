@@ -21,9 +21,19 @@ from service.logging import log_fields
 from service.model_cache import localize
 from service.warmup import warm_up
 
-__all__ = ["LoadedModel", "load_model", "resolve_device", "resolve_served"]
+__all__ = ["LoadedModel", "Uncalibrated", "is_calibrated", "load_model", "resolve_device", "resolve_served"]
 
 log = logging.getLogger("service.loader")
+
+
+class Uncalibrated(ValueError):
+    """The version has no calibrated confidence and the service was not told to serve it anyway."""
+
+
+def is_calibrated(manifest: dict[str, Any]) -> bool:
+    """Whether the manifest holds a fitted confidence section (`training.calibrate`)."""
+    section = manifest.get("confidence")
+    return isinstance(section, dict) and isinstance(section.get("model"), dict)
 
 
 @dataclass(frozen=True)
@@ -53,6 +63,10 @@ class LoadedModel:
     @property
     def manifest(self) -> dict[str, Any]:
         return self.bundle.manifest
+
+    @property
+    def calibrated(self) -> bool:
+        return is_calibrated(self.bundle.manifest)
 
 
 def resolve_device(setting: str) -> torch.device:
@@ -106,10 +120,12 @@ def load_model(
     device: torch.device,
     estimator_cfg: EstimatorConfig,
     warmup: bool = True,
+    allow_uncalibrated: bool = False,
 ) -> LoadedModel:
     """Verify every file of `resolved`, build its bundle on `device` and warm it up.
 
     Raises:
+        Uncalibrated: the version has no confidence section and not `allow_uncalibrated`.
         model_store.ModelStoreError: missing or corrupt files (verify runs first, so nothing
             unverified is parsed); ValueError: tensors that do not fit the manifest's network;
             WarmupError or any estimator error: the version does not run.
@@ -121,6 +137,12 @@ def load_model(
         bundle = load_bundle_from_store(source_store, source, device)
     except ValueError as exc:
         raise ValueError(f"{resolved.ref}: {exc}") from exc
+    if not allow_uncalibrated and not is_calibrated(bundle.manifest):
+        raise Uncalibrated(
+            f"{resolved.ref} has no calibrated confidence (no 'confidence' section in its manifest), so its "
+            "confidences mean nothing; calibrate it (python -m training.onboard, or training.calibrate + "
+            "training.publish --confidence), or serve it anyway with --allow-uncalibrated (POSE_ALLOW_UNCALIBRATED=true)"
+        )
     estimator = PoseEstimator(bundle, estimator_cfg)
     warmup_ms = warm_up(estimator) if warmup else 0.0
     load_ms = (time.perf_counter() - start) * 1e3

@@ -91,7 +91,14 @@ class Reloader:
             self.engine.not_ready_reason = f"loading {note}"
         try:
             model = await asyncio.to_thread(
-                load_model, self.store, resolved, self.settings.model, self.device, self.settings.estimator, self.settings.warmup
+                load_model,
+                self.store,
+                resolved,
+                self.settings.model,
+                self.device,
+                self.settings.estimator,
+                self.settings.warmup,
+                allow_uncalibrated=self.settings.allow_uncalibrated,
             )
         except Exception as exc:  # any failure of a new version must leave the old one serving
             self._refused[resolved.version] = f"{type(exc).__name__}: {exc}"

@@ -90,6 +90,10 @@ class EstimateResponse(BaseModel):
     poses: list[Pose] = Field(description="sorted by object id, then instance")
     not_found: list[int] = Field(description="ids asked for without any pose")
     timings_ms: Timings
+    calibrated: bool | None = Field(
+        None,
+        description="extension: false when the model's confidence is not calibrated (served with --allow-uncalibrated); absent otherwise",
+    )
 
 
 class ErrorBody(BaseModel):
@@ -108,6 +112,7 @@ class HealthResponse(BaseModel):
 class ReadyResponse(BaseModel):
     ready: bool
     model: ModelRef | None = None
+    calibrated: bool | None = Field(None, description="extension: whether the served version's confidence is calibrated")
     message: str | None = Field(None, description="why the service is not ready (last load error)")
 
 
@@ -124,6 +129,7 @@ class ModelInfo(BaseModel):
     confidence: dict[str, Any] | None = Field(
         None, description="extension: the calibrated confidence model (threshold, calibration split, ROC AUC); null = uncalibrated"
     )
+    calibrated: bool = Field(True, description="extension: whether the confidence is calibrated (false: served with --allow-uncalibrated)")
     loaded_at: str = Field(description="when this version started serving (UTC, ISO 8601)")
     load_ms: float = Field(description="resolve + verify + load + warm-up time")
 

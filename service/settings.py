@@ -45,6 +45,10 @@ class Settings(BaseSettings):
     model_fallback_latest: bool = Field(True, description="when the alias in --model does not exist (yet), serve NAME@latest until it does")
     device: str = Field("auto", description="auto (cuda when available), cpu, cuda or cuda:N")
     warmup: bool = Field(True, description="run one synthetic frame through a model before serving it")
+    # An uncalibrated confidence is a score, not a probability: serving it must be a choice.
+    allow_uncalibrated: bool = Field(
+        False, description='serve a version without a calibrated confidence; its answers then carry "calibrated": false'
+    )
 
     # Admission, batching and timeouts.
     max_body_bytes: int = Field(32 * MIB, ge=1024, description="largest accepted request body in bytes (413 above)")

@@ -207,6 +207,7 @@ def _publish_tiny(store_root: Path, catalogue, frames, seed: int, promote: str |
     from fcgf6d.bundle import FORMAT_VERSION, PreprocessConfig, bundle_files, load_bundle
     from fcgf6d.estimator import EstimatorConfig, PoseEstimator
     from fcgf6d.nets import UNetConfig, build_unet
+    from fcgf6d.registration import ConfidenceModel
     from model_store import ModelStore
     from training.publish import build_object_cache
 
@@ -228,6 +229,14 @@ def _publish_tiny(store_root: Path, catalogue, frames, seed: int, promote: str |
         # most inliers): the manifest narrows the production defaults for this model, as a real
         # checkpoint's does.
         "estimator": {"matching_top_k": 1, "hypotheses": 1, "sampling": "uniform", "ransac_iterations": 10_000, "fallback": False},
+        # The service refuses a version without a confidence section (unless --allow-uncalibrated):
+        # the estimator's default weights, written out, so that the service serves it with the
+        # confidences it always had. Not fitted: `uncalibrated_version` publishes one without.
+        "confidence": {
+            "model": ConfidenceModel.default().model_dump(mode="json"),
+            "threshold": 0.5,
+            "calibration": {"note": "tests/conftest.py: the default weights, not fitted to anything"},
+        },
     }
     files = bundle_files(scene_net, object_net, build_object_cache(object_net, catalogue, preprocess, seed=seed))
     bundle = load_bundle(

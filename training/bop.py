@@ -16,7 +16,7 @@ import json
 import sys
 from collections import Counter
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +50,9 @@ class BopInstance:
 
 @dataclass(frozen=True)
 class BopSample:
-    """One frame: rgb (H, W, 3) uint8, depth_mm (H, W) float32 (0 = none), K (3, 3) float64."""
+    """One frame: rgb (H, W, 3) uint8, depth_mm (H, W) float32 (0 = none), K (3, 3) float64.
+    distractor_boxes: [x, y, w, h] of the distractor shapes in view (`training.synth` splits
+    write them to scene_distractors.json; empty for other splits)."""
 
     scene_id: int
     im_id: int
@@ -58,6 +60,7 @@ class BopSample:
     depth_mm: np.ndarray
     K: np.ndarray
     instances: list[BopInstance]
+    distractor_boxes: list[list[int]] = field(default_factory=list)
 
 
 def _load_json(path: Path) -> Any:
@@ -92,6 +95,7 @@ class _Frame:
     K: np.ndarray
     depth_scale: float
     gt: list[dict[str, Any]]  # kept instances: obj_id, R, t, visib_fract, gt_index, bbox_visib
+    distractor_boxes: list[list[int]]
 
 
 class BopSplit:
@@ -137,6 +141,8 @@ class BopSplit:
         cam_path, gt_path, info_path = (scene_dir / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"))
         cams, gts = _load_json(cam_path), _load_json(gt_path)
         infos = _load_json(info_path) if info_path.is_file() else None
+        distractor_path = scene_dir / "scene_distractors.json"
+        distractors = _load_json(distractor_path) if distractor_path.is_file() else {}
         if infos is None and min_visib > 0:
             raise BopFormatError(f"{info_path}: missing, but min_visib_fract > 0 needs it")
         for key in sorted(gts, key=int):
@@ -168,7 +174,8 @@ class BopSplit:
                     }
                 )
             if kept or keep_empty:
-                self._frames.append(_Frame(scene_id, int(key), K, depth_scale, kept))
+                boxes = [[int(v) for v in box] for box in distractors.get(key, [])]
+                self._frames.append(_Frame(scene_id, int(key), K, depth_scale, kept, boxes))
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -211,9 +218,8 @@ class BopSplit:
                 if mask.shape != depth.shape:
                     raise BopFormatError(f"{mask_path}: mask {mask.shape} does not match the depth {depth.shape}")
             instances.append(BopInstance(g["obj_id"], g["R"].copy(), g["t"].copy(), mask, g["visib_fract"], g["gt_index"], g["bbox_visib"]))
-        return BopSample(
-            frame.scene_id, frame.im_id, rgb, depth.astype(np.float32) * np.float32(frame.depth_scale), frame.K.copy(), instances
-        )
+        depth_mm = depth.astype(np.float32) * np.float32(frame.depth_scale)
+        return BopSample(frame.scene_id, frame.im_id, rgb, depth_mm, frame.K.copy(), instances, [list(b) for b in frame.distractor_boxes])
 
     def load(self, scene_id: int, im_id: int) -> BopSample:
         """Load a frame by its BOP ids."""

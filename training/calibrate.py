@@ -11,7 +11,7 @@ client makes, each labelled right or wrong against the ground truth (`SAMPLE_KIN
 |---|---|---|
 | `true_box` | each visible instance with its visible box | ADD(S) < 0.1 d |
 | `jittered_box` | that box shifted and rescaled (a sloppy detector) | ADD(S) < 0.1 d |
-| `confused_box` | an object given another object's box (a detector's confusion) | wrong, unless the object is in the box too |
+| `confused_box` | an object given another object's box (a detector's confusion); with one object, a distractor's box | wrong, unless the object is in the box too |
 | `clutter_box` | an object given a box on the background | wrong |
 | `no_box` | every catalogue object, no detections (the detection-free path) | right when within 0.1 d of an instance; absent objects wrong |
 
@@ -34,6 +34,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from fcgf6d.bundle import ModelBundle, load_bundle_from_store
 from fcgf6d.estimator import Detection, Frame, PoseEstimator
@@ -89,7 +90,16 @@ def _frame_boxes(sample: Any, bundle: ModelBundle, rng: np.random.Generator, min
         nx, ny = np.clip(x + dx + (bw - nw) / 2, 0, w - 2), np.clip(y + dy + (bh - nh) / 2, 0, h - 2)
         requests.append(("jittered_box", Detection(inst.obj_id, (float(nx), float(ny), float(min(nw, w - nx)), float(min(nh, h - ny))))))
         others = sorted(set(bundle.objects) - {inst.obj_id})
-        requests.append(("confused_box", Detection(int(rng.choice(others)), (x, y, bw, bh))))
+        if others:
+            requests.append(("confused_box", Detection(int(rng.choice(others)), (x, y, bw, bh))))
+    # A catalogue of one object has no other object to confuse it with: a detector's confusion
+    # is then the object's box put on a distractor shape (one per frame, as often as true boxes).
+    distractors = [b for b in getattr(sample, "distractor_boxes", []) if b[2] > 0 and b[3] > 0]
+    if len(bundle.objects) == 1 and distractors:
+        (only,) = bundle.objects
+        for _ in visible:
+            dx, dy, dw, dh = distractors[int(rng.integers(len(distractors)))]
+            requests.append(("confused_box", Detection(int(only), (float(dx), float(dy), float(dw), float(dh)))))
     # A box on the background: the size of a random visible box, placed where no instance is.
     occupied = np.zeros((h, w), bool)
     for inst, _ in visible:
@@ -155,7 +165,10 @@ def collect_samples(
     reader = BopSplit(split)
     rng = np.random.default_rng(seed)
     samples: list[Sample] = []
-    for index in range(min(len(reader), max_frames or len(reader))):
+    # A frame takes seconds (every request kind, the box-free search included): show how far it is.
+    for index in tqdm(
+        range(min(len(reader), max_frames or len(reader))), desc=f"calibrate {Path(split).name}", unit="frame", mininterval=2
+    ):
         sample = reader[index]
         frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
         requests = [(k, d) for k, d in _frame_boxes(sample, bundle, rng, min_visib) if k in kinds]
@@ -238,7 +251,7 @@ def real_negative_report(
     `random_boxes` random boxes per frame (clutter, drawn from `seed`), and no box at all."""
     rng = np.random.default_rng(seed)
     scores: dict[str, list[float]] = {"decoy_boxes": [], "random_boxes": [], "no_boxes": []}
-    for frame, boxes in _read_real_frames(split):
+    for frame, boxes in tqdm(_read_real_frames(split), desc="real negatives", unit="frame", mininterval=2):
         ids = sorted(estimator.bundle.objects)
         for kind, kind_boxes in (("decoy_boxes", boxes), ("random_boxes", _random_boxes(rng, np.shape(frame.depth)[:2], random_boxes))):
             dets = [Detection(obj, box) for box in kind_boxes for obj in ids]

@@ -1,6 +1,6 @@
 """Publish trained networks to the model store, with the object-feature cache and the manifest.
 
-    python -m training.publish --run runs/demo --models data/lmo/models --name lmo \\
+    python -m training.publish --run runs/demo --models data/lmo/models --name lmo --names data/lmo/names.json \\
         [--calib-split data/synth_lmo_calib] [--eval-split data/synth_lmo_test] [--promote production]
     python -m training.publish --from-version lmo@6 --models ... --estimator '{...}' ...
 
@@ -12,17 +12,22 @@ The object network runs here, once per object, so that the service needs only th
 at run time. With --calib-split the confidence is calibrated (a logistic model on registration
 evidence, fitted to predict ADD(S) < 0.1 d); with --eval-split the evaluation table goes into the
 manifest.
+
+Object names: `--names FILE` (JSON `{"1": "ape"}`), else the `name` fields of the models folder's
+models_info.json, else `obj_<id:06d>`; `--from-version` keeps the source version's names.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import json
 import shlex
 import subprocess
 import sys
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -45,9 +50,31 @@ from fcgf6d.objects import ObjectModel, sample_surface
 from fcgf6d.registration import ConfidenceModel
 from model_store import ModelStore
 
-__all__ = ["build_object_cache", "code_revision", "publish_networks", "publish_run", "publish_version"]
+__all__ = ["build_object_cache", "code_revision", "publish_networks", "publish_run", "held_out_metrics", "publish_version", "read_names"]
 
 POOL_POINTS = 20_000
+
+
+def read_names(path: str | Path) -> dict[int, str]:
+    """Object names from a JSON object `{"1": "alphabet_soup", "16": "mustard"}`.
+
+    Raises:
+        ValueError: unreadable, not an object, a key that is not a positive integer, or an empty name.
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot read the names file ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f'{path}: must be a JSON object {{"1": "name", ...}}, got {type(data).__name__}')
+    names = {}
+    for key, value in data.items():
+        if not str(key).isdigit() or int(key) < 1:
+            raise ValueError(f"{path}: key {key!r} is not an object id (a positive integer)")
+        if not isinstance(value, str) or not value.strip():
+            raise ValueError(f"{path}: object {key} has no name (got {value!r})")
+        names[int(key)] = value.strip()
+    return names
 
 
 def build_object_cache(
@@ -90,6 +117,18 @@ def build_object_cache(
             )
         )
     return entries
+
+
+def held_out_metrics(bundle: Any, split: str | Path, priors: tuple[str, ...], max_frames: int | None = None) -> dict[str, Any]:
+    """The manifest's `metrics`: the held-out evaluation for each prior; the first is the summary."""
+    from training.evaluate import evaluate_bundle
+
+    by_prior = {}
+    for p in priors:
+        report = evaluate_bundle(bundle, split, None, prior=p, max_frames=max_frames, progress=True)  # type: ignore[arg-type]
+        by_prior[p] = {"summary": report.summary, "per_object": report.rows}
+    first = next(iter(by_prior))
+    return {"split": str(split), "prior": first, **by_prior[first], "by_prior": by_prior}
 
 
 def _json_safe(value: Any) -> Any:
@@ -136,12 +175,15 @@ def publish_networks(
     estimator: dict[str, Any] | None = None,
     confidence: dict[str, Any] | None = None,
     eval_priors: tuple[str, ...] | None = None,
+    metrics: dict[str, Any] | None = None,
 ) -> int:
     """Compute the object cache, optionally calibrate and evaluate, and publish a new version.
 
     confidence: a ready `confidence` section (`python -m training.calibrate --json`) instead of
         calibrating on `calib_split`. eval_priors: the priors the held-out metrics are measured
         with (default: `prior`); the first one's are `metrics.summary`, all of them `metrics.by_prior`.
+        metrics: ready held-out metrics (`held_out_metrics`, measured on these networks and
+        confidence) instead of evaluating on `eval_split`.
     """
     objects = build_object_cache(object_net, catalogue, preprocess, seed=seed)
     files = bundle_files(scene_net, object_net, objects)
@@ -180,14 +222,9 @@ def publish_networks(
             manifest["confidence"] = calibrate(bundle, [calib_split], seed=seed, max_frames=max_frames)
         bundle.manifest["confidence"] = manifest.get("confidence")
         if eval_split:
-            from training.evaluate import evaluate_bundle
-
-            by_prior = {}
-            for p in eval_priors or (prior,):
-                report = evaluate_bundle(bundle, eval_split, None, prior=p, max_frames=max_frames)
-                by_prior[p] = {"summary": report.summary, "per_object": report.rows}
-            first = next(iter(by_prior))
-            manifest["metrics"] = {"split": str(eval_split), "prior": first, **by_prior[first], "by_prior": by_prior}
+            manifest["metrics"] = held_out_metrics(bundle, eval_split, eval_priors or (prior,), max_frames)
+    if metrics is not None:
+        manifest["metrics"] = metrics
     version = store.publish(name, files, _json_safe(manifest))
     if promote:
         store.promote(name, version, promote)
@@ -200,10 +237,12 @@ def publish_run(
     store: ModelStore,
     name: str,
     train_command: str | None = None,
+    names: Mapping[int, str] | None = None,
     **kwargs: Any,
 ) -> int:
-    """Publish the networks of a training run folder (`python -m training.train --run-dir`)."""
-    from fcgf6d.objects import LMO_NAMES, load_catalogue
+    """Publish the networks of a training run folder (`python -m training.train --run-dir`).
+    `names` (id -> name) over the models_info.json `name` fields (else `obj_<id:06d>`)."""
+    from fcgf6d.objects import load_catalogue
     from training.checkpoint import load_run
 
     run = Path(run_dir)
@@ -218,7 +257,7 @@ def publish_run(
         normalize_features=cfg.model.normalize_features,
         crop_factor=d.crop_factor if d.crop else None,
     )
-    catalogue = load_catalogue(models_dir, names=LMO_NAMES, object_ids=d.object_ids)
+    catalogue = load_catalogue(models_dir, names=names, object_ids=d.object_ids)
     log = run / "train_log.jsonl"
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
     val = [r for r in records if r.get("kind") == "val"]
@@ -249,19 +288,21 @@ def publish_version(
     models_dir: str | Path,
     store: ModelStore,
     name: str,
+    names: Mapping[int, str] | None = None,
     **kwargs: Any,
 ) -> int:
     """Republish the networks of version `ref` of `source` (verified first) as a new version of
     `name` in `store`: the same weights, training config and preprocessing (legacy manifests
     read as `load_bundle` serves them), with the manifest's `training` record carried over plus
-    `republished_from`. The object cache is recomputed with the same seed.
+    `republished_from`. The object cache is recomputed with the same seed; objects of the source
+    version (same id and diameter) keep its names unless `names` gives others.
 
     Raises:
         model_store.ModelStoreError: `ref` does not resolve or fails verification.
         ValueError: the weights do not fit the manifest's network.
     """
     from fcgf6d.nets import FeaturePair
-    from fcgf6d.objects import LMO_NAMES, load_catalogue
+    from fcgf6d.objects import load_catalogue
     from training.checkpoint import load_networks
     from training.config import TrainConfig
 
@@ -271,7 +312,16 @@ def publish_version(
     model = FeaturePair(cfg.model.net, cfg.model.shared_weights)
     load_networks(model, resolved.path, "cpu")
     model.eval()
-    catalogue = load_catalogue(models_dir, names=LMO_NAMES, object_ids=cfg.data.object_ids)
+    # The source's names go with its objects: an id of another models folder is another object
+    # (told apart by its diameter), which takes its own name.
+    before = {int(o["id"]): o for o in source.read_json(resolved, "objects.json", verify=False)}
+    catalogue = load_catalogue(models_dir, names=names, object_ids=cfg.data.object_ids)
+    kept = {
+        o.id: str(before[o.id]["name"])
+        for o in catalogue
+        if o.id in before and abs(float(before[o.id]["diameter_mm"]) - o.diameter_mm) <= 1e-3 * o.diameter_mm and o.id not in (names or {})
+    }
+    catalogue = [dataclasses.replace(o, name=kept[o.id]) if o.id in kept else o for o in catalogue]
     training = {**(manifest.get("training") or {}), "republished_from": f"{manifest['name']}@{manifest['version']}"}
     return publish_networks(
         store,
@@ -296,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models", required=True, help="BOP models folder of the catalogue")
     parser.add_argument("--name", default="lmo", help="model name in the store")
     parser.add_argument("--store", default=None, help="model store root (default: the bundled store)")
+    parser.add_argument("--names", type=Path, default=None, help='object names, JSON {"1": "mustard"} (default: models_info.json names)')
     parser.add_argument("--calib-split", default=None, help="BOP split to calibrate the confidence on")
     parser.add_argument("--eval-split", default=None, help="held-out BOP split whose metrics go into the manifest")
     parser.add_argument("--prior", choices=["none", "gt"], default="none", help="detection prior of the held-out metrics")
@@ -322,7 +373,12 @@ def main(argv: list[str] | None = None) -> int:
         estimator = parse_estimator_settings(args.estimator)
     except ValueError as exc:  # say which setting, before any work
         parser.error(f"--estimator: {exc}")
+    try:
+        names = read_names(args.names) if args.names else None
+    except ValueError as exc:
+        parser.error(f"--names: {exc}")
     common: dict[str, Any] = dict(
+        names=names,
         calib_split=args.calib_split,
         eval_split=args.eval_split,
         prior=args.prior,

@@ -198,12 +198,13 @@ def frame_from_bop(
 
 
 def object_pools(models_dir: str | Path, pool_points: int, seed: int) -> list[ObjectPool]:
-    """Dense surface pools of every object of a BOP models folder (seeded)."""
-    from fcgf6d.objects import LMO_NAMES, load_catalogue, sample_surface
+    """Dense surface pools of every object of a BOP models folder (seeded); names as the
+    catalogue gives them (models_info.json `name` fields, else `obj_<id:06d>`): training reads ids."""
+    from fcgf6d.objects import load_catalogue, sample_surface
 
     rng = np.random.default_rng(seed)
     pools = []
-    for obj in load_catalogue(models_dir, names=LMO_NAMES):
+    for obj in load_catalogue(models_dir):
         points, colors, normals = sample_surface(obj, pool_points, rng)
         centre = np.asarray(obj.bbox_min_mm, np.float32) + 0.5 * np.asarray(obj.extents_mm, np.float32)
         pools.append(ObjectPool(obj.id, obj.name, float(obj.diameter_mm), bool(obj.symmetric), centre, points, colors, normals))

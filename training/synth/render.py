@@ -60,7 +60,12 @@ class InstanceView:
 
 @dataclass(frozen=True)
 class Frame:
-    """One rendered view: rgb (H, W, 3) uint8, depth_mm (H, W) uint16 (0 = none), K (3, 3)."""
+    """One rendered view: rgb (H, W, 3) uint8, depth_mm (H, W) uint16 (0 = none), K (3, 3).
+
+    distractor_boxes: [x, y, w, h] of each distractor shape's visible pixels (at least
+    `MIN_DISTRACTOR_PIXELS`): the boxes a detector might confuse with an object, which
+    calibration needs when the catalogue has a single object (no other object to confuse it with).
+    """
 
     rgb: np.ndarray
     depth_mm: np.ndarray
@@ -68,6 +73,10 @@ class Frame:
     R_w2c: np.ndarray
     t_w2c: np.ndarray
     instances: list[InstanceView]
+    distractor_boxes: tuple[tuple[int, int, int, int], ...] = ()
+
+
+MIN_DISTRACTOR_PIXELS = 100
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -285,4 +294,18 @@ class SceneRenderer:
                     visib_fract=n_visib / n_all if n_all else 0.0,
                 )
             )
-        return Frame(rgb=rgb, depth_mm=depth, K=self.K.copy(), R_w2c=view.R_c_w, t_w2c=view.t_c_w, instances=instances)
+        distractors = []
+        for k, part in enumerate(self.layout.parts):
+            # Distractors are the solid-coloured parts (objects carry `obj`, the room a planar texture).
+            if part.obj is None and part.solid is not None and (seen := gid == k).sum() >= MIN_DISTRACTOR_PIXELS:
+                x, y, bw, bh = _bbox(seen)
+                distractors.append((x, y, bw, bh))
+        return Frame(
+            rgb=rgb,
+            depth_mm=depth,
+            K=self.K.copy(),
+            R_w2c=view.R_c_w,
+            t_w2c=view.t_c_w,
+            instances=instances,
+            distractor_boxes=tuple(distractors),
+        )

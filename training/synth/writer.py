@@ -4,6 +4,7 @@ Layout of ``<out>/``::
 
     manifest.json, camera.json
     <scene_id:06d>/scene_camera.json, scene_gt.json, scene_gt_info.json
+    <scene_id:06d>/scene_distractors.json (not BOP: per image the distractors' visible boxes [x, y, w, h])
     <scene_id:06d>/rgb/<im_id:06d>.png, depth/<im_id:06d>.png (uint16 mm, depth_scale 1.0)
     <scene_id:06d>/mask/<im_id:06d>_<inst:06d>.png, mask_visib/<im_id:06d>_<inst:06d>.png
 
@@ -100,6 +101,7 @@ def write_scene(scene_dir: Path, frames: Iterator[Frame], on_frame: Callable[[],
     cams: dict[str, Any] = {}
     gts: dict[str, Any] = {}
     infos: dict[str, Any] = {}
+    distractors: dict[str, Any] = {}
     per_object: Counter[int] = Counter()
     n_inst = 0
     with ThreadPoolExecutor(max_workers=1) as pool:
@@ -128,6 +130,7 @@ def write_scene(scene_dir: Path, frames: Iterator[Frame], on_frame: Callable[[],
                 }
                 for inst in frame.instances
             ]
+            distractors[str(im_id)] = [list(box) for box in frame.distractor_boxes]
             per_object.update(int(inst.obj_id) for inst in frame.instances)
             n_inst += len(frame.instances)
             if on_frame is not None:
@@ -137,6 +140,7 @@ def write_scene(scene_dir: Path, frames: Iterator[Frame], on_frame: Callable[[],
     _dump(scene_dir / "scene_camera.json", cams)
     _dump(scene_dir / "scene_gt.json", gts)
     _dump(scene_dir / "scene_gt_info.json", infos)
+    _dump(scene_dir / "scene_distractors.json", distractors)
     return {"frames": len(cams), "instances": n_inst, "per_object": dict(per_object)}
 
 
