@@ -1,13 +1,19 @@
 # One command per job on a fresh machine: `make serve` runs the service on the bundled model,
-# `make test` passes the tests. Both create .venv/ first when it is missing.
+# `make test` passes the tests, `make onboard MODELS=DIR NAME=NAME` turns your meshes into a served
+# model (docs/own_objects.md). They create .venv/ first when it is missing.
 PY      := .venv/bin/python
 PIP     := .venv/bin/pip
 HOST    ?= 127.0.0.1
 PORT    ?= 8000
+# make serve [MODEL=NAME@REF] [STORE=ROOT]; make onboard MODELS=DIR NAME=NAME [BUDGET=] [STORE=] [PROMOTE=] [ARGS=]
+MODEL   ?=
+STORE   ?=
+BUDGET  ?= quick
+PROMOTE ?= production
 # Every install reads the same pins: torch/open3d in constraints.txt, the rest in the lock.
 LOCK    := -c docker/constraints.txt -c docker/requirements.lock
 
-.PHONY: install lint test test-fast serve bench card lock
+.PHONY: install lint test test-fast serve onboard bench card lock
 
 .venv/.installed: pyproject.toml docker/constraints.txt docker/requirements.lock
 	python3 -m venv .venv
@@ -36,7 +42,13 @@ test-fast: .venv/.installed
 	$(PY) -m pytest -q -m "unit and not slow"
 
 serve: .venv/.installed
-	$(PY) -m service --host $(HOST) --port $(PORT)
+	$(PY) -m service --host $(HOST) --port $(PORT) $(if $(MODEL),--model $(MODEL)) $(if $(STORE),--model-store $(STORE))
+
+# Meshes in, a calibrated model out: render, train, calibrate, evaluate, publish NAME@k to STORE
+# (default: the bundled store) and move NAME@PROMOTE. ARGS= passes more flags (--names FILE, --resume).
+onboard: .venv/.installed
+	$(if $(and $(MODELS),$(NAME)),,$(error usage: make onboard MODELS=DIR NAME=NAME [BUDGET=quick|standard|full] [STORE=ROOT]))
+	$(PY) -m training.onboard --models $(MODELS) --name $(NAME) --budget $(BUDGET) --promote $(PROMOTE) $(if $(STORE),--store $(STORE)) $(ARGS)
 
 # docs/model_card.md from the manifests (store + docs/model_history); a test checks it is current.
 card: .venv/.installed

@@ -2,8 +2,9 @@
 #
 #   docker compose up -d                    GPU service + Prometheus + Grafana
 #   docker compose --profile cpu up -d      the same with the CPU service, no GPU needed
-#   docker compose run --rm trainer         train on the GPUs, publish, promote: the running
-#                                           service hot-reloads the new version
+#   docker compose run --rm trainer         onboard the meshes in data/$ONBOARD_MODELS (GPU):
+#                                           render, train, calibrate, publish, promote; the
+#                                           running service hot-reloads the new version
 #   docker compose run --rm trainer-cpu     the same on CPU
 #
 # How the profiles give exactly that: the GPU service is in profile `gpu`, and `.env` beside this
@@ -39,19 +40,28 @@ x-service: &service
 
 x-trainer: &trainer
   restart: "no"
-  # Arguments of `python -m training.train` (the entrypoint runs it under torchrun). Paths are
-  # relative to /workspace, which mirrors the repository root (training/configs, data/, runs/).
+  # Onboarding (`python -m training.onboard`, docs/own_objects.md): the meshes of a BOP models
+  # folder in, NAME@k published to the shared store and promoted to production; a running service
+  # that serves NAME@production (POSE_MODEL) hot-reloads it. Paths are relative to /workspace,
+  # where ./data is mounted. --resume: a rerun after a failure starts at the failed stage. One
+  # process: it trains on one GPU (--device auto).
+  entrypoint: [python, -m, training.onboard]
   command:
-    - --config
-    - ${TRAIN_CONFIG:-training/configs/demo.yaml}
-    - --run-dir
-    - runs/${TRAIN_RUN:-compose}
+    - --models
+    - data/${ONBOARD_MODELS:-hope/models}
+    - --name
+    - ${POSE_MODEL_NAME:-hope}
+    - --budget
+    - ${ONBOARD_BUDGET:-quick}
     - --store
     - /models
-    - --publish
-    - ${POSE_MODEL_NAME:-lmo}
     - --promote
     - production
+    - --work
+    - runs/${TRAIN_RUN:-onboard}
+    - --real-negatives
+    - data/real_ycbv/test
+    - --resume
   volumes:
     - models:/models
     - runs:/workspace/runs

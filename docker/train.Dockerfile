@@ -6,9 +6,12 @@
 #   CPU:           docker build -f docker/train.Dockerfile -t fcgf6d/pose-train:cpu \
 #                    --build-arg BASE_IMAGE=ubuntu:24.04 \
 #                    --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cpu .
-# Run (one node, all its GPUs; publishes to and promotes in the store mounted at /models):
-#   docker run --gpus all -v models:/models -v "$PWD/data:/workspace/data:ro" fcgf6d/pose-train:gpu \
-#     --config training/configs/demo.yaml --run-dir runs/demo --store /models --publish lmo --promote production
+# Run (one node, all its GPUs; writes a run folder, which docs/training.md's recipe calibrates and publishes):
+#   docker run --gpus all -v "$PWD/data:/workspace/data:ro" -v runs:/workspace/runs fcgf6d/pose-train:gpu \
+#     --config training/configs/demo.yaml --run-dir runs/demo
+# Onboarding (meshes in, a calibrated version in the store at /models; docs/own_objects.md):
+#   docker run --gpus all --entrypoint python -v models:/models -v "$PWD/data:/workspace/data:ro" fcgf6d/pose-train:gpu \
+#     -m training.onboard --models data/hope/models --name hope --store /models --work runs/onboard --promote production
 # Several nodes: the same NNODES, RDZV_ENDPOINT=host:port and RDZV_ID on every node (c10d
 # rendezvous, so no NODE_RANK) (see docker/train-entrypoint.sh and docs/deploy.md).
 #
@@ -60,7 +63,7 @@ RUN apt-get update \
 
 COPY --from=builder /opt/venv /opt/venv
 # Fails the build here, not at start-up, when a shared library is missing from this stage.
-RUN /opt/venv/bin/python -c "import torch, open3d, fcgf6d, model_store, training.train; print('torch', torch.__version__, 'open3d', open3d.__version__)"
+RUN /opt/venv/bin/python -c "import torch, open3d, fcgf6d, model_store, training.train, training.onboard; print('torch', torch.__version__, 'open3d', open3d.__version__)"
 COPY --chmod=0755 docker/train-entrypoint.sh /usr/local/bin/train-entrypoint
 # /workspace mirrors the repository root, so config paths such as training/configs/demo.yaml and
 # the data/ and runs/ folders they name resolve as they do in a checkout.
@@ -76,4 +79,4 @@ WORKDIR /workspace
 # torchrun forwards SIGTERM to its workers.
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["/usr/local/bin/train-entrypoint"]
-CMD ["--config", "training/configs/demo.yaml", "--run-dir", "runs/demo", "--store", "/models", "--publish", "lmo", "--promote", "production"]
+CMD ["--config", "training/configs/demo.yaml", "--run-dir", "runs/demo"]

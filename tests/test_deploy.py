@@ -186,11 +186,12 @@ def test_services_and_trainers_share_the_models_volume() -> None:
         assert SERVICE_PORT in container_ports(services[name])
     for name in ("trainer", "trainer-cpu"):
         assert volume_mounts(services[name])["/models"] == ("models", False)
+        # python -m training.onboard --models data/hope/models --name hope ... --store /models --promote production
+        assert services[name]["entrypoint"] == ["python", "-m", "training.onboard"]
         command = services[name]["command"]
-        # python -m training.train --config .. --store /models --publish lmo --promote production
-        for flag, value in (("--store", "/models"), ("--publish", "lmo"), ("--promote", "production")):
+        for flag, value in (("--store", "/models"), ("--name", "hope"), ("--promote", "production"), ("--models", "data/hope/models")):
             assert command[command.index(flag) + 1] == value, command
-        assert command[command.index("--config") + 1] == "training/configs/demo.yaml"
+        assert "--resume" in command  # a rerun after a failure continues at the failed stage
     # models-init seeds the volume where its image's CMD says, for the images' user.
     (seed_cmd,) = [json.loads(a) for kw, a in dockerfile_instructions(DOCKER / "models-seed.Dockerfile") if kw == "CMD"]
     _, seed_target, seed_owner = seed_cmd
@@ -200,12 +201,12 @@ def test_services_and_trainers_share_the_models_volume() -> None:
         assert user == seed_owner, f"{name} runs as {user}, the seeded volume belongs to {seed_owner}"
 
 
-def test_default_training_config_exists() -> None:
-    # The trainers' default --config, resolved in /workspace (= the repository root, see
-    # docker/train.Dockerfile, which copies training/configs there).
+def test_the_trainers_default_models_and_negatives_exist() -> None:
+    # The onboarding command's folders, resolved in /workspace, where ./data is mounted.
     command = compose_config(None)["services"]["trainer"]["command"]
-    config = command[command.index("--config") + 1]
-    assert (ROOT / config).is_file(), f"{config} (the trainer's default --config) is missing"
+    for flag in ("--models", "--real-negatives"):
+        folder = command[command.index(flag) + 1]
+        assert (ROOT / folder).is_dir(), f"{folder} (the trainer's {flag}) is missing"
 
 
 def test_every_image_has_a_build_and_dockerfile() -> None:

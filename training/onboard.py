@@ -165,7 +165,7 @@ def run(job: Job, checked: CheckedModels, resume: bool = False) -> dict[str, Any
             _log(f"stage {index}/{len(names)} {stage}: done earlier ({done['seconds']:.0f} s), skipped")
             continue
         function, needs_records = STAGES[stage]
-        _log(f"stage {index}/{len(names)} {stage}: {(function.__doc__ or '').splitlines()[0]}")
+        _log(f"stage {index}/{len(names)} {stage}: {' '.join((function.__doc__ or '').split()).split('. ')[0]}")
         start = time.perf_counter()
         try:
             output = function(job, {k: v.get("output", {}) for k, v in stages.items()}) if needs_records else function(job)

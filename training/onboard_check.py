@@ -164,18 +164,25 @@ def detect_symmetries(obj_id: int, path: Path, info: dict[str, Any], points: int
     d0, i0 = tree.query(q)
     base_d, base_c = float(d0.mean()), float(np.abs(cq - c[i0]).mean())
     centre = np.asarray(obj.bbox_min_mm, np.float64) + 0.5 * np.asarray(obj.extents_mm, np.float64)
-    _, _, axes = np.linalg.svd(p - centre, full_matrices=False)
+    # Candidate axes: the model's own (BOP meshes are usually modelled axis-aligned), then the
+    # principal axes of the surface; a few degrees off the true axis fail the test at the rim.
+    _, _, principal = np.linalg.svd(p - centre, full_matrices=False)
+    axes = [*np.eye(3), *(a for a in principal if np.abs(np.eye(3) @ a).max() < np.cos(np.deg2rad(3)))]
 
     def holds(R: np.ndarray) -> bool:
         moved = (p - centre) @ R.T + centre
         d, i = tree.query(moved)
-        return float(d.mean()) < 1.5 * base_d + 0.002 * obj.diameter_mm and float(np.abs(c - c[i]).mean()) < base_c + 0.03
+        # Scanned colours differ between the halves of a symmetric object (mean colour difference
+        # over the baseline: LM-O's eggbox +0.027, glue +0.037); a turned label differs more
+        # (HOPE's mustard +0.046, BBQ sauce +0.062, both turned about their long axis).
+        return float(d.mean()) < 1.5 * base_d + 0.002 * obj.diameter_mm and float(np.abs(c - c[i]).mean()) < base_c + 0.04
 
     def turn(axis: np.ndarray, angle: float) -> np.ndarray:
         k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
         return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
 
-    continuous, discrete = [], []
+    continuous: list[dict[str, list[float]]] = []
+    discrete: list[list[float]] = []
     for axis in axes:
         if all(holds(turn(axis, a)) for a in (np.pi / 3, np.pi / 2, np.pi)):
             continuous.append({"axis": [float(v) for v in axis], "offset": [float(v) for v in centre]})

@@ -278,8 +278,22 @@ def stage_publish(job: Job, records: dict[str, Any]) -> dict[str, Any]:
         command=job.command,
     )
     card = job.path("model_card.md")
+    names = ", ".join(f"{o['id']} {o['name']}" for o in store.read_json(f"{job.name}@{version}", "objects.json"))
+    intended = f"""## Intended use and limits
+
+- **Task**: 6D pose (R, t in mm, model -> camera) of the objects {names} in RGB-D frames, with a
+  calibrated confidence in [0, 1].
+- **Made by** `python -m training.onboard` (the command is in each version's row): `{job.init}`'s
+  networks fine-tuned on synthetic renders of your meshes; no real image was used. Real sensors add
+  noise and missing depth the renders only approximate: check the confidence on your own frames
+  before relying on it (docs/own_objects.md).
+- **Metrics**: on held-out renders never trained or calibrated on (half of their scenes with
+  uniformly random orientations), with the true visible boxes (`gt`) and without boxes (`none`).
+"""
     try:
-        card.write_text(build_card(Path(job.store), None))
+        card.write_text(
+            build_card(Path(job.store), None, intended_use=intended, generated=f"`python -m training.onboard` from {job.store}")
+        )
     except (OSError, ValueError, KeyError) as exc:  # the card is a report; the version is published
         card.write_text(f"model card not written: {exc}\n")
     return {"published": f"{job.name}@{version}", "promoted": job.promote, "model_card": str(card)}
