@@ -33,7 +33,7 @@ lint: .venv/.installed
 	$(PY) -m ruff format --check .
 	$(PY) -m mypy
 
-# Every tier: unit, model, server, deploy (and slow).
+# Every tier: unit, model, server, deploy, onboard (and slow).
 test: .venv/.installed
 	$(PY) -m pytest -q
 

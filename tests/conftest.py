@@ -16,8 +16,8 @@ Fixtures:
     pose_errors        compare poses with ground truth: pose_errors(poses, frame, catalogue) -> list.
     wait_until         wait_until(predicate, timeout_s, what): poll until true, else fail (no sleeps).
 
-Tiers: every test module sets one of the markers unit / model / server / deploy (checked at
-collection); `slow` marks tests over ~4 s. `make test` runs all, `make test-fast` the fast units.
+Tiers: every test module sets one of the markers unit / model / server / deploy / onboard (checked
+at collection); `slow` marks tests over ~4 s. `make test` runs all, `make test-fast` the fast units.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def pytest_sessionstart(session: pytest.Session) -> None:
         raise pytest.UsageError(f"LM-O models not found at {LMO_MODELS}: they are vendored in data/lmo (or set FCGF6D_SHARED)")
 
 
-TIERS = ("unit", "model", "server", "deploy")  # pyproject.toml [tool.pytest.ini_options] markers
+TIERS = ("unit", "model", "server", "deploy", "onboard")  # pyproject.toml [tool.pytest.ini_options] markers
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -1,8 +1,8 @@
 """Where the tests find their data: the LM-O models vendored in ``data/lmo`` (a clone alone runs the
 suite), unless ``FCGF6D_SHARED`` names a shared folder laid out as ``<shared>/data/lmo/models``.
 
-One textured HOPE model (16, the mustard bottle) is vendored in ``data/hope``; ``FCGF6D_SHARED``
-may point at a fuller set. Real YCB-V negatives are vendored in ``data/real_ycbv``.
+Four textured HOPE models (1, 2, 11, 16) are vendored in ``data/hope``; ``FCGF6D_SHARED`` may
+point at another set. Real YCB-V negatives are vendored in ``data/real_ycbv``.
 """
 
 from __future__ import annotations

@@ -103,8 +103,8 @@ def plan(args: argparse.Namespace, budget: Budget | None = None) -> tuple[Job, C
             problems.append(str(exc))
     else:
         raise OnboardError(f"--init {args.init}: {'; '.join(problems)} (give --init NAME@REF of a version there, e.g. lmo@production)")
-    if not str(store).startswith("s3://") and Path(store).exists() and not os.access(store, os.W_OK):
-        raise OnboardError(f"--store {store}: not writable")
+    if not str(store).startswith("s3://") and Path(store).exists() and not (Path(store).is_dir() and os.access(store, os.W_OK)):
+        raise OnboardError(f"--store {store}: not a writable folder")
     work = Path(args.work) if args.work else REPO / "runs" / f"onboard_{args.name}"
     negatives, note = _real_negatives(Path(args.real_negatives) if args.real_negatives else DEFAULT_REAL_NEGATIVES, checked)
     job = Job(

@@ -52,15 +52,13 @@ BUDGETS: dict[str, Budget] = {
     "quick": Budget(
         train_scenes=6,
         train_frames_per_scene=5,
-        calib_scenes=2,
+        calib_scenes=3,
         calib_frames_per_scene=4,
         heldout_scenes=2,
         heldout_frames_per_scene=4,
-        steps=60,
-        minutes=6,
-        calib_frames=6,
+        steps=100,
+        minutes=5,
         report_frames=2,
-        eval_frames=6,
     ),
     # The LM-O recipe's sizes, for a CPU afternoon.
     "standard": Budget(
