@@ -124,7 +124,8 @@ services:
       dockerfile: docker/train.Dockerfile
     image: fcgf6d/pose-train:gpu
     environment:
-      # Empty: one worker per visible GPU (docker/train-entrypoint.sh).
+      # Training alone under torchrun (`run --rm --entrypoint train-entrypoint trainer --config ...`):
+      # empty = one worker per visible GPU (docker/train-entrypoint.sh).
       NPROC_PER_NODE: ${NPROC_PER_NODE:-}
     deploy:
       resources:

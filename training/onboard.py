@@ -29,7 +29,6 @@ from training.onboard_stages import BUDGETS, STAGES, Budget, Job
 __all__ = ["OnboardError", "main", "plan", "run"]
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_REAL_NEGATIVES = REPO / "data" / "real_ycbv" / "test"
 RECORDS = "stages.json"
 BUNDLED = REPO / "model_store" / "bundled"
 
@@ -105,8 +104,9 @@ def plan(args: argparse.Namespace, budget: Budget | None = None) -> tuple[Job, C
         raise OnboardError(f"--init {args.init}: {'; '.join(problems)} (give --init NAME@REF of a version there, e.g. lmo@production)")
     if not str(store).startswith("s3://") and Path(store).exists() and not (Path(store).is_dir() and os.access(store, os.W_OK)):
         raise OnboardError(f"--store {store}: not a writable folder")
-    work = Path(args.work) if args.work else REPO / "runs" / f"onboard_{args.name}"
-    negatives, note = _real_negatives(Path(args.real_negatives) if args.real_negatives else DEFAULT_REAL_NEGATIVES, checked)
+    work = Path(args.work) if args.work else Path("runs") / f"onboard_{args.name}"  # beside the command, as training's run folders
+    default_negatives = next((p for p in (Path("data/real_ycbv/test"), REPO / "data" / "real_ycbv" / "test") if p.is_dir()), None)
+    negatives, note = _real_negatives(Path(args.real_negatives) if args.real_negatives else default_negatives, checked)
     job = Job(
         models=work / "models",
         name=args.name,
@@ -195,7 +195,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--init-store", default=None, help="store holding --init (default: --store if it has it, else the bundled store)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="auto: CUDA for training, calibration, evaluation")
     p.add_argument("--promote", default=None, help="alias to point at the new version (e.g. production)")
-    p.add_argument("--work", default=None, help="work folder of the stages (default runs/onboard_NAME)")
+    p.add_argument("--work", default=None, help="work folder of the stages (default ./runs/onboard_NAME)")
     p.add_argument("--resume", action="store_true", help="continue the run in --work from its first unfinished stage")
     p.add_argument("--real-negatives", default=None, help="real frames without your objects (default data/real_ycbv/test)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
