@@ -14,9 +14,13 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+
+if TYPE_CHECKING:
+    from fcgf6d.bundle import ModelBundle
+    from training.config import TrainConfig
 
 __all__ = ["BUDGETS", "STAGES", "Budget", "Job"]
 
@@ -98,7 +102,7 @@ class Job:
         return self.work.joinpath(*parts)
 
 
-def _synth_config(job: Job, free_rotation: bool = False) -> Any:
+def _synth_config(job: Job, free_rotation: bool = False) -> dict[str, Any]:
     from training.synth.config import SynthConfig
 
     cfg = SynthConfig()
@@ -115,7 +119,7 @@ def _render(job: Job, out: Path, scenes: int, frames: int, seed: int, free_rotat
     from training.synth.writer import render_split
 
     cfg = SynthConfig.model_validate({**_synth_config(job, free_rotation), "frames_per_scene": frames})
-    return render_split(job.models, out, scenes, seed, cfg, workers=job.budget.render_workers, progress=True)
+    return render_split(job.models, out, scenes, seed, cfg, workers=job.budget.render_workers, progress=True, desc=f"render {out.name}")
 
 
 def _merge_scenes(parts: list[Path], out: Path) -> None:
@@ -165,7 +169,7 @@ def _init_manifest(job: Job) -> tuple[dict[str, Any], Path]:
     return store.verify(resolved), resolved.path
 
 
-def train_config(job: Job) -> Any:
+def train_config(job: Job) -> TrainConfig:
     """The --init version's training config, fine-tuning its networks on the user's samples."""
     from fcgf6d.estimator_config import merge_settings
     from training.config import TrainConfig
@@ -218,7 +222,7 @@ def stage_candidate(job: Job) -> dict[str, Any]:
     return {"candidate": f"{job.name}@{version}"}
 
 
-def _candidate(job: Job, records: dict[str, Any]) -> Any:
+def _candidate(job: Job, records: dict[str, Any]) -> ModelBundle:
     from fcgf6d.bundle import load_bundle_from_store
     from model_store import ModelStore
 
@@ -289,6 +293,8 @@ def stage_publish(job: Job, records: dict[str, Any]) -> dict[str, Any]:
   uniformly random orientations), with the true visible boxes (`gt`) and without boxes (`none`).
 """
     try:
+        if str(job.store).startswith("s3://"):
+            raise ValueError("the model card reads a folder store")
         card.write_text(
             build_card(Path(job.store), None, intended_use=intended, generated=f"`python -m training.onboard` from {job.store}")
         )

@@ -169,10 +169,12 @@ def render_split(
     object_ids: Sequence[int] | None = None,
     workers: int = 1,
     progress: bool = True,
+    desc: str | None = None,
 ) -> dict[str, Any]:
     """Render ``scenes`` scenes of ``cfg.frames_per_scene`` frames each into the BOP split ``out``.
 
-    ``workers`` > 1 renders scenes in that many processes (each ray-casting single-threaded).
+    ``workers`` > 1 renders scenes in that many processes (each ray-casting single-threaded);
+    ``desc`` labels the progress bar.
     Returns the manifest (also written to ``<out>/manifest.json``).
     """
     from tqdm import tqdm
@@ -184,7 +186,7 @@ def render_split(
     out.mkdir(parents=True, exist_ok=True)
     ids = None if object_ids is None else sorted({int(i) for i in object_ids})
     catalogue = load_catalogue(models_dir, object_ids=ids)
-    bar = tqdm(total=scenes * cfg.frames_per_scene, unit="frame", disable=not progress)
+    bar = tqdm(total=scenes * cfg.frames_per_scene, unit="frame", disable=not progress, desc=desc)
     stats: dict[int, dict[str, Any]] = {}
     if workers == 1:
         for scene_id in range(scenes):
