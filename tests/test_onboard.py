@@ -38,12 +38,12 @@ TINY = BUDGETS["quick"].model_copy(
 )
 
 
-def onboard(models: Path, names: dict[str, str], tmp_path: Path, *extra: str) -> tuple[int, Path, Path]:
+def onboard(models: Path, names: dict[str, str], tmp_path: Path, *extra: str, negatives: Path = REAL_YCBV) -> tuple[int, Path, Path]:
     names_file = tmp_path / "names.json"
     names_file.write_text(json.dumps(names))
     store, work = tmp_path / "store", tmp_path / "work"
     argv = ["--models", str(models), "--names", str(names_file), "--name", "mine", "--store", str(store), "--work", str(work)]
-    argv += ["--device", "cpu", "--threads", "2", "--promote", "production", "--real-negatives", str(REAL_YCBV), *extra]
+    argv += ["--device", "cpu", "--threads", "2", "--promote", "production", "--real-negatives", str(negatives), *extra]
     return main(argv, budget=TINY), store, work
 
 
@@ -67,7 +67,7 @@ def check_published(store: Path, work: Path, names: dict[str, str]) -> dict:
     return manifest
 
 
-def test_one_object_end_to_end_then_resume_does_nothing_again(tmp_path: Path, capfd) -> None:
+def test_one_object_end_to_end_a_failed_stage_resumes_there(tmp_path: Path, capfd) -> None:
     # The HOPE mustard bottle alone: no other object to confuse it with, so the confused boxes
     # are the distractors' boxes.
     models = tmp_path / "models"
@@ -75,21 +75,35 @@ def test_one_object_end_to_end_then_resume_does_nothing_again(tmp_path: Path, ca
     for name in ("obj_000016.ply", "obj_000016.png"):
         shutil.copy(HOPE_MODELS / name, models / name)  # no models_info.json: everything is computed
     names = {"16": "mustard"}
-    rc, store, work = onboard(models, names, tmp_path)
-    assert rc == 0
+    # Real negatives with an image missing: the calibrate stage fails on it (after render,
+    # samples, train and candidate), and says which stage to resume at.
+    negatives = tmp_path / "real" / "test"
+    shutil.copytree(REAL_YCBV.parent, negatives.parent)
+    missing = next((negatives / "000049" / "rgb").iterdir())
+    kept = missing.read_bytes()
+    missing.unlink()
+    rc, store, work = onboard(models, names, tmp_path, negatives=negatives)
+    assert rc == 1
+    err = capfd.readouterr().err
+    assert "stage calibrate FAILED" in err and "--resume to start at calibrate" in err
+    records = json.loads((work / "stages.json").read_text())["stages"]
+    assert [k for k, r in records.items() if r["status"] == "done"] == ["render", "samples", "train", "candidate"]
+    assert records["calibrate"]["status"] == "failed" and "readable rgb" in records["calibrate"]["error"]
+    assert not store.exists()  # nothing published
+    # Without --resume the work folder is refused; with it, the run starts at calibrate.
+    missing.write_bytes(kept)
+    assert onboard(models, names, tmp_path, negatives=negatives)[0] == 2
+    assert "add --resume" in capfd.readouterr().err
+    assert onboard(models, names, tmp_path, "--resume", negatives=negatives)[0] == 0
+    err = capfd.readouterr().err
+    assert "train: done earlier" in err and "stage 5/7 calibrate: done in" in err and "no models_info.json" in err
+    assert re.search(r"calibrate calib: .*\[\d\d:\d\d<\d\d:\d\d", err)  # a progress bar: elapsed < remaining
     manifest = check_published(store, work, names)
     assert manifest["confidence"]["calibration"]["fit"]["per_kind"]["confused_box"]["samples"] > 0
-    err = capfd.readouterr().err
-    assert "no models_info.json" in err and "stage 7/7 publish: done in" in err and "times: render" in err
-    assert re.search(r"calibrate calib: .*\[\d\d:\d\d<\d\d:\d\d", err)  # a progress bar: elapsed < remaining
-    # A second run in the same work folder is refused without --resume, and does nothing with it.
-    assert onboard(models, names, tmp_path)[0] == 2
-    assert "add --resume" in capfd.readouterr().err
-    assert onboard(models, names, tmp_path, "--resume")[0] == 0
+    # Done: resuming again publishes nothing more; other inputs in this work folder are refused.
+    assert onboard(models, names, tmp_path, "--resume", negatives=negatives)[0] == 0
     assert "publish: done earlier" in capfd.readouterr().err
-    assert ModelStore(store).list_versions("mine") == [1]
-    # Other inputs in the same work folder: refused, nothing written.
-    assert onboard(models, {"16": "yellow"}, tmp_path, "--resume")[0] == 2
+    assert onboard(models, {"16": "yellow"}, tmp_path, "--resume", negatives=negatives)[0] == 2
     assert ModelStore(store).list_versions("mine") == [1]
 
 

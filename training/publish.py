@@ -14,7 +14,8 @@ evidence, fitted to predict ADD(S) < 0.1 d); with --eval-split the evaluation ta
 manifest.
 
 Object names: `--names FILE` (JSON `{"1": "ape"}`), else the `name` fields of the models folder's
-models_info.json, else `obj_<id:06d>`; `--from-version` keeps the source version's names.
+models_info.json, else `obj_<id:06d>`; `--from-version` keeps the source version's names for its objects
+(the same id and diameter).
 """
 
 from __future__ import annotations
