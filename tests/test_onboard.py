@@ -86,6 +86,7 @@ def test_one_object_end_to_end_a_failed_stage_resumes_there(tmp_path: Path, capf
     assert rc == 1
     err = capfd.readouterr().err
     assert "stage calibrate FAILED" in err and "--resume to start at calibrate" in err
+    assert re.search(r"calibrate calib: .*\[\d\d:\d\d<\d\d:\d\d", err)  # a progress bar: elapsed < remaining
     records = json.loads((work / "stages.json").read_text())["stages"]
     assert [k for k, r in records.items() if r["status"] == "done"] == ["render", "samples", "train", "candidate"]
     assert records["calibrate"]["status"] == "failed" and "readable rgb" in records["calibrate"]["error"]
@@ -96,8 +97,8 @@ def test_one_object_end_to_end_a_failed_stage_resumes_there(tmp_path: Path, capf
     assert "add --resume" in capfd.readouterr().err
     assert onboard(models, names, tmp_path, "--resume", negatives=negatives)[0] == 0
     err = capfd.readouterr().err
-    assert "train: done earlier" in err and "stage 5/7 calibrate: done in" in err and "no models_info.json" in err
-    assert re.search(r"calibrate calib: .*\[\d\d:\d\d<\d\d:\d\d", err)  # a progress bar: elapsed < remaining
+    # The calibration samples collected before the failure are reused (<work>/calib_cache).
+    assert "train: done earlier" in err and "stage 5/7 calibrate: done in" in err and "calibrate calib" not in err
     manifest = check_published(store, work, names)
     assert manifest["confidence"]["calibration"]["fit"]["per_kind"]["confused_box"]["samples"] > 0
     # Done: resuming again publishes nothing more; other inputs in this work folder are refused.
