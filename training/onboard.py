@@ -190,7 +190,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--name", required=True, help="model name in the store (e.g. hope)")
     p.add_argument("--names", type=Path, default=None, help='object names, JSON {"1": "alphabet_soup", "16": "mustard"}')
     p.add_argument("--store", default=None, help="model store root (default: $POSE_MODEL_STORE or the bundled store)")
-    p.add_argument("--budget", choices=sorted(BUDGETS), default="quick", help="how much to render and train (docs/own_objects.md)")
+    p.add_argument("--budget", choices=list(BUDGETS), default="quick", help="how much to render and train (docs/own_objects.md)")
     p.add_argument("--init", default="lmo@production", help="networks to fine-tune, NAME@REF (default lmo@production)")
     p.add_argument("--init-store", default=None, help="store holding --init (default: --store if it has it, else the bundled store)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="auto: CUDA for training, calibration, evaluation")
