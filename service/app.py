@@ -194,9 +194,10 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
         "/readyz", response_model=ReadyResponse, responses={503: {"model": ErrorResponse}}, tags=["probes"], methods=["GET", "HEAD"]
     )
     async def readyz() -> ReadyResponse:
+        model = engine.require_model()
         last = reloader.last
         status = ReloadStatus(result=last.result, message=last.public, at=last.at) if last is not None else None
-        return ReadyResponse(ready=True, model=_model_ref(engine.require_model()), reload=status)
+        return ReadyResponse(ready=True, model=_model_ref(model), calibrated=model.calibrated, reload=status)
 
     @app.api_route("/metrics", tags=["probes"], response_class=Response, methods=["GET", "HEAD"])
     async def metrics_endpoint() -> Response:
@@ -217,6 +218,7 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             preprocess=model.bundle.preprocess.model_dump(mode="json"),
             network=model.bundle.network.model_dump(mode="json"),
             confidence=manifest.get("confidence"),
+            calibrated=model.calibrated,
             loaded_at=model.loaded_at,
             load_ms=round(model.load_ms, 1),
         )
@@ -362,6 +364,7 @@ def create_app(settings: Settings | None = None, store: ModelStore | None = None
             poses=poses,
             not_found=not_found,
             timings_ms=Timings(**{k: round(v, 3) if isinstance(v, float) else v for k, v in timings.items()}),
+            calibrated=None if outcome.model.calibrated else False,  # present only when false: calibrated answers are unchanged
         )
 
     # Outermost last: the request context (ids, logs, metrics) wraps the body limit.

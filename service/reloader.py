@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import datetime as dt
+import functools
 import logging
 import threading
 import time
@@ -162,8 +163,9 @@ class Reloader:
             self.engine.not_ready_reason = f"loading {resolved.ref}"
         s = self.settings
         try:
+            load = functools.partial(load_model, allow_uncalibrated=s.allow_uncalibrated)
             model = await self._call(
-                f"loading {resolved.ref}", s.load_timeout_s, load_model, self.store, resolved, s.model, self.device, s.estimator, s.warmup
+                f"loading {resolved.ref}", s.load_timeout_s, load, self.store, resolved, s.model, self.device, s.estimator, s.warmup
             )
         except Exception as exc:  # any failure of a new version must leave the old one serving
             self._refused[resolved.version] = f"{type(exc).__name__}: {exc}"
@@ -173,7 +175,7 @@ class Reloader:
                 extra=log_fields(version=resolved.ref, error=str(exc), serving=self._serving()),
             )
             message = f"{resolved.ref} was refused ({type(exc).__name__}: {exc}); still serving {self._serving()}"
-            public = f"{resolved.ref} was refused ({type(exc).__name__}); still serving {self._serving()}"
+            public = f"{resolved.ref} was refused ({self._public(exc)}); still serving {self._serving()}"
             return self._failed(message, public, count)
         self.engine.metrics.model_load_seconds.observe(time.perf_counter() - start)
         old = self.engine.swap(model)

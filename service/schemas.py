@@ -91,6 +91,10 @@ class EstimateResponse(BaseModel):
     poses: list[Pose] = Field(description="sorted by object id, then instance")
     not_found: list[int] = Field(description="ids asked for without any pose")
     timings_ms: Timings
+    calibrated: bool | None = Field(
+        None,
+        description="extension: false when the model's confidence is not calibrated (served with --allow-uncalibrated); absent otherwise",
+    )
 
 
 class ErrorBody(BaseModel):
@@ -118,6 +122,7 @@ class ReloadStatus(BaseModel):
 class ReadyResponse(BaseModel):
     ready: bool
     model: ModelRef | None = None
+    calibrated: bool | None = Field(None, description="extension: whether the served version's confidence is calibrated")
     message: str | None = Field(None, description="why the service is not ready (last load error)")
     reload: ReloadStatus | None = Field(None, description="the latest model-store check that did something; a failure keeps the old model")
 
@@ -135,6 +140,7 @@ class ModelInfo(BaseModel):
     confidence: dict[str, Any] | None = Field(
         None, description="extension: the calibrated confidence model (threshold, calibration split, ROC AUC); null = uncalibrated"
     )
+    calibrated: bool = Field(True, description="extension: whether the confidence is calibrated (false: served with --allow-uncalibrated)")
     loaded_at: str = Field(description="when this version started serving (UTC, ISO 8601)")
     load_ms: float = Field(description="resolve + verify + load + warm-up time")
 
