@@ -272,3 +272,13 @@ def test_request_cost_bench_measures_each_case_on_a_fresh_server(tmp_path: Path)
     assert len(extra) == 2 and all(r["value"] > 0 for r in extra)  # a request adds memory above idle
     assert {(r["params"]["boxes"], r["params"]["free_objects"]) for r in extra} == {(0, 1), (1, 0)}
     assert _by_metric(records, "peak_rss_mb")[0]["value"] > 300  # the server's model and torch
+
+
+def test_sensor_stats_bench_compares_real_frames_with_renders(tmp_path: Path) -> None:
+    records = _run_bench("sensor_stats.py", "--renders", "1", out=tmp_path / "s.json")
+    by_source = {(r["params"]["source"], r["metric"]): r["value"] for r in records}
+    assert {r["params"]["frames"] for r in records if r["params"]["source"] == "real"} == {2}  # both real frames
+    for source in ("real", "render"):
+        assert 0 <= by_source[(source, "missing")] <= 1 and 0 <= by_source[(source, "saturation")] <= 1
+        assert 0 < by_source[(source, "plane_noise_mm")] < 20  # a table plane within millimetres
+    assert by_source[("real", "missing_bright")] > 0  # the real sensor loses depth on bright, shiny surfaces
