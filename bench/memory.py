@@ -44,16 +44,19 @@ def single_colour_parts(width: int, height: int) -> dict:
     }
 
 
-def measure(url: str, pid: int, parts: dict, clients: int) -> dict:
-    """Peak RSS (MiB) while `clients` send `parts` at once; statuses and wall time."""
+def measure(url: str, pid: int, parts: dict, clients: int = 1, timeout_s: float = 300) -> dict:
+    """Peak RSS (MiB) while `clients` send `parts` at once; wall time of the slowest and the
+    answers counted by status and error code (e.g. "1 x 200, 7 x 503 overloaded")."""
     sampler = RssSampler(pid, period_s=0.02)
     sampler.start()
     time.sleep(0.1)  # one sample of the idle process before the requests
-    statuses: list[int] = []
+    statuses: list[str] = []
     start = time.perf_counter()
 
     def send() -> None:
-        statuses.append(httpx.post(f"{url}/estimate", files=parts, timeout=300).status_code)
+        response = httpx.post(f"{url}/estimate", files=parts, timeout=timeout_s)
+        code = response.json().get("error", {}).get("code") if response.status_code != 200 else None
+        statuses.append(f"{response.status_code} {code}" if code else str(response.status_code))
 
     threads = [threading.Thread(target=send) for _ in range(clients)]
     for t in threads:
@@ -62,7 +65,8 @@ def measure(url: str, pid: int, parts: dict, clients: int) -> dict:
         t.join()
     wall = time.perf_counter() - start
     time.sleep(0.1)
-    return {"peak_rss_mb": sampler.stop() / 2**20, "wall_s": wall, "statuses": ",".join(map(str, sorted(statuses)))}
+    counts = {status: statuses.count(status) for status in sorted(set(statuses))}
+    return {"peak_rss_mb": sampler.stop() / 2**20, "wall_s": wall, "statuses": ", ".join(f"{n} x {s}" for s, n in counts.items())}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,7 +19,6 @@ import argparse
 import json
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -28,7 +27,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from load import RssSampler, _frame_parts, start_server  # noqa: E402
+from load import _frame_parts, start_server  # noqa: E402
+from memory import measure  # noqa: E402
 
 from fcgf6d.metrics import format_table  # noqa: E402
 from records import record, write_records  # noqa: E402
@@ -58,30 +58,6 @@ def case_parts(frame: dict, size: tuple[int, int], boxes: int, free_objects: int
         text["detections"] = json.dumps(detections)
     parts.update({k: (None, v.encode(), "text/plain") for k, v in text.items()})
     return parts
-
-
-def measure(url: str, pid: int, parts: dict, clients: int = 1) -> dict:
-    """Wall time of the slowest client and the peak RSS (MiB) while `clients` send `parts` at once."""
-    sampler = RssSampler(pid, period_s=0.02)
-    sampler.start()
-    time.sleep(0.1)
-    statuses: list[str] = []
-    start = time.perf_counter()
-
-    def send() -> None:
-        response = httpx.post(f"{url}/estimate", files=parts, timeout=600)
-        code = response.json().get("error", {}).get("code") if response.status_code != 200 else None
-        statuses.append(f"{response.status_code} {code}" if code else str(response.status_code))
-
-    threads = [threading.Thread(target=send) for _ in range(clients)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    wall = time.perf_counter() - start
-    time.sleep(0.1)
-    counts = {status: statuses.count(status) for status in sorted(set(statuses))}
-    return {"wall_s": wall, "peak_rss_mb": sampler.stop() / 2**20, "statuses": ", ".join(f"{n} x {s}" for s, n in counts.items())}
 
 
 CASES = [  # (size, boxes, objects without a box, max_instances)
@@ -176,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         work = request_work(shape, estimator.fallback_crops)
         proc, url, idle_mb = _serve(lifted + server_args)
         try:
-            result = measure(url, proc.pid, case_parts(frames[size], size, boxes, free, instances))
+            result = measure(url, proc.pid, case_parts(frames[size], size, boxes, free, instances), timeout_s=600)
         finally:
             _stop(proc)
         row = {
@@ -209,7 +185,9 @@ def main(argv: list[str] | None = None) -> int:
         boxes, free, instances = (int(v) for v in args.concurrent_case.split(","))
         proc, url, idle_mb = _serve(server_args)
         try:
-            result = measure(url, proc.pid, case_parts(frames[(640, 480)], (640, 480), boxes, free, instances), clients=args.concurrent)
+            result = measure(
+                url, proc.pid, case_parts(frames[(640, 480)], (640, 480), boxes, free, instances), clients=args.concurrent, timeout_s=600
+            )
         finally:
             _stop(proc)
         params = {"model": name, "case": f"640x480, {boxes} boxes, {free} free, k {instances}", "clients": args.concurrent}
