@@ -6,7 +6,6 @@ Both are plain ASGI (not `BaseHTTPMiddleware`) so that bodies stream through unt
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import re
 import time
@@ -168,9 +167,12 @@ class BodyLimitMiddleware:
 
     async def _drain(self, receive: Receive, received: int, deadline: float) -> None:
         """Read and drop the rest of the body until it ends, `drain_bytes` have come in all, or
-        the client goes quiet (ApiError 408 from `_next`)."""
+        the client goes quiet (the answer waiting on the drain then goes out as it is)."""
         while received <= self.drain_bytes:
-            message = await self._next(receive, deadline)
+            try:
+                message = await self._next(receive, deadline)
+            except ApiError:  # quiet past a deadline
+                return
             if message["type"] != "http.request":
                 return
             received += len(message.get("body", b""))
@@ -203,8 +205,7 @@ class BodyLimitMiddleware:
         declared = _header(scope, b"content-length")
         if declared is not None and declared.strip().isdigit() and int(declared) > self.max_bytes:
             error = self._too_large(declared.strip())
-            with contextlib.suppress(ApiError):  # a client that stops sending gets its 413 now
-                await self._drain(receive, 0, deadline)
+            await self._drain(receive, 0, deadline)  # a client that stops sending gets its 413 then
             await _send_json(send, error.status, error.body(), close)
             return
         received = 0
@@ -221,8 +222,7 @@ class BodyLimitMiddleware:
             received += len(message.get("body", b""))
             if received > self.max_bytes:
                 if not body_done:
-                    with contextlib.suppress(ApiError):
-                        await self._drain(receive, received, deadline)
+                    await self._drain(receive, received, deadline)
                 raise self._too_large(f"over {received}")
             if not body_done and scope.get("state", {}).get(SHUTTING_DOWN):
                 drain_before_close = True
@@ -237,8 +237,7 @@ class BodyLimitMiddleware:
         async def draining_send(message: Message) -> None:
             if drain_before_close and message["type"] == "http.response.body" and not message.get("more_body", False):
                 await send({**message, "more_body": True})  # the whole answer (Content-Length), not yet its end
-                with contextlib.suppress(ApiError):
-                    await self._drain(receive, received, deadline)
+                await self._drain(receive, received, deadline)
                 message = {"type": "http.response.body", "body": b"", "more_body": False}
             await send(message)
 
