@@ -9,7 +9,7 @@ model"):
   asked for, a proposal crop once.
 
 `CostModel` turns that work and the image size into seconds and MiB with coefficients fitted on
-measurements (`bench/request_cost.py`, the 2-core development CPU); `admit` refuses a request
+measurements (`bench/request_cost.py`, the 2-core development CPU); `Admission.check` refuses a request
 predicted to exceed the request timeout or the whole memory budget with 422 over_budget; the
 engine then holds the predicted MiB and seconds while the request runs (`Engine.reserve`: 503
 while they do not fit beside the running requests'), so that the running requests never add more

@@ -297,12 +297,11 @@ def decode_estimate(
     refine = parse_refine(parts["refine"]) if "refine" in parts else False
     predicted_mb = predicted_s = 0.0
     if max_request_cost is not None or admission is not None:
-        max_request_cost = max_request_cost if max_request_cost is not None else 2**62
         header = read_header(parts["rgb"].data)  # None: decode_rgb below says what is wrong
         if header is not None and header.width * header.height <= max_image_pixels:  # else: invalid_rgb below
             n_objects = len(objects) if objects is not None else (catalogue_size or 1)
             cost = request_cost(header.width * header.height, len(detections) + n_objects, max_instances)
-            if cost > max_request_cost:
+            if max_request_cost is not None and cost > max_request_cost:
                 raise ApiError(
                     422,
                     "over_budget",
