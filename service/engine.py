@@ -231,9 +231,9 @@ class Engine:
             why = ""
         if why:
             self.metrics.rejected.labels(reason="budget").inc()
-            raise overloaded(
-                f"the server's {why}; retry after the Retry-After delay", max(self.retry_after_s(), math.ceil(self._reserved_s))
-            )
+            # At least until the running requests' predicted work is done, within the configured bound.
+            retry_s = min(max(s.retry_after_s, s.max_retry_after_s), max(self.retry_after_s(), math.ceil(self._reserved_s)))
+            raise overloaded(f"the server's {why}; retry after the Retry-After delay", retry_s)
         self._reserved_mb += mebibytes
         self._reserved_s += seconds
         self.metrics.reserved_memory.set(self._reserved_mb)
