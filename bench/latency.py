@@ -38,6 +38,7 @@ from fcgf6d.estimator import Detection, EstimatorConfig, Frame, PoseEstimator  #
 from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
 from fcgf6d.frames import ESTIMATE_STAGES  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
+from fcgf6d.passes import DeviceQueue  # noqa: E402
 from model_store import ModelStore, ModelStoreError, default_root  # noqa: E402
 from records import record, write_records  # noqa: E402
 from service.imaging import decode_depth, decode_rgb  # noqa: E402
@@ -110,21 +111,19 @@ def time_once(
     # The service tells `prepare` the objects asked for, so that crops alone can go through the network.
     scene = estimator.prepare(Frame(rgb, depth, K, 1.0), detections, objects=objects if skip_whole else None)
     prepared = time.perf_counter()
-    feats = estimator.scene_features([scene])[0]
-    if feats.whole.is_cuda:
-        torch.cuda.synchronize()
-    networked = time.perf_counter()
-    _, _, timings = estimator.solve(scene, feats, objects=objects, detections=detections)
+    # As the service: the solve sends its clouds to the device thread (estimator.use_threads) and
+    # searches each object as its pass comes back, so "network" overlaps "registration".
+    _, _, timings = estimator.solve(scene, None, objects=objects, detections=detections)
     end = time.perf_counter()
     return {
         # Without detections `prepare` also ranks the proposals (reported on their own).
         "decode": (decoded - start) * 1e3,
         "proposals": scene.timings_ms.get("proposals", 0.0),
         "preprocess": (prepared - decoded) * 1e3 - scene.timings_ms.get("proposals", 0.0),
-        "network": (networked - prepared) * 1e3,
+        "network": timings.get("network", 0.0),
         # Without detections: the later-ranked proposal crops' cut and network pass.
         "proposal_crops": timings.get("proposal_crops", 0.0),
-        "registration": timings.get("registration", (end - networked) * 1e3),
+        "registration": timings.get("registration", 0.0),
         # Cutting the second, re-centred crop of each detection and its network pass, when the model
         # recentres (its search is in registration).
         "recentre": timings.get("recentre", 0.0),
@@ -157,8 +156,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--ransac-iterations", type=int, default=None)
     parser.add_argument("--hypotheses", type=int, default=None, help="verified RANSAC poses (default: the checkpoint's)")
-    parser.add_argument("--solve-threads", type=int, default=None, help="objects solved at once (default: the estimator's)")
-    parser.add_argument("--prior", choices=["none", "gt"], default="none", help="gt: send the ground-truth boxes")
+    parser.add_argument("--solve-threads", type=int, default=None, help="searches run at once (default: the estimator's)")
+    parser.add_argument("--crop-passes", type=int, default=None, help="passes a round's crops are split into (default: the estimator's)")
+    parser.add_argument("--prior", choices=["none", "gt", "both"], default="none", help="gt: send the ground-truth boxes; both: one after the other")
+    parser.add_argument(
+        "--url",
+        action="append",
+        default=None,
+        help="bench a running server through HTTP instead (bench/latency_http.py); twice: two servers, interleaved",
+    )
+    parser.add_argument("--clients", type=int, default=1, help="with --url: also the throughput of this many clients at once")
     parser.add_argument(
         "--whole-scene",
         choices=["auto", "always"],
@@ -182,6 +189,9 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     devices = (["cpu"] + (["cuda"] if torch.cuda.is_available() else [])) if args.devices == "auto" else args.devices.split(",")
     width, height = (int(v) for v in args.size.split("x"))
+    priors = ["none", "gt"] if args.prior == "both" else [args.prior]
+    if args.url:
+        return _main_http(args, priors, (width, height))
 
     with tempfile.TemporaryDirectory() as tmp:
         if args.random_weights:
@@ -192,10 +202,11 @@ def main(argv: list[str] | None = None) -> int:
                 store.resolve(ref)
             except ModelStoreError as exc:
                 parser.error(f"{exc}; pass --model-store / --model, or --random-weights ARCH to bench random weights")
-        overrides = {"ransac_iterations": args.ransac_iterations, "hypotheses": args.hypotheses, "solve_threads": args.solve_threads}
+        overrides = {"ransac_iterations": args.ransac_iterations, "hypotheses": args.hypotheses, "solve_threads": args.solve_threads, "crop_passes": args.crop_passes}
         cfg = EstimatorConfig.model_validate({**settings, **{k: v for k, v in overrides.items() if v is not None}})
         frames = render_frames(args.models_dir, args.frames, seed=11, size=(width, height), scene_objects=args.scene_objects)
         rows, records = [], []
+        device_queue = DeviceQueue(torch_threads=torch.get_num_threads())
         for device in devices:
             loaded = load_model(store, store.resolve(ref), ref, torch.device(device), cfg, warmup=True)
             ids = sorted(loaded.bundle.objects)
@@ -204,10 +215,11 @@ def main(argv: list[str] | None = None) -> int:
                     loaded.bundle, preprocess=loaded.bundle.preprocess.model_copy(update={"scene_points": n_points})
                 )
                 estimator = PoseEstimator(bundle, cfg)
-                for n_objects in (int(v) for v in args.objects.split(",")):
+                estimator.use_threads(device_queue)
+                for prior, n_objects in ((p, int(v)) for p in priors for v in args.objects.split(",")):
                     runs, searched = [], []
                     for frame in frames:
-                        detections = frame[3][:n_objects] if args.prior == "gt" else []
+                        detections = frame[3][:n_objects] if prior == "gt" else []
                         objects = sorted({d.object_id for d in detections}) if detections else ids[:n_objects]
                         searched.append(len(detections) or len(objects))
                         skip = args.whole_scene == "auto"
@@ -216,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                     objects = list(range(min(searched)))
                     row = {
                         "device": device,
-                        "prior": args.prior,
+                        "prior": prior,
                         "whole": args.whole_scene,
                         "objects": len(objects),
                         "V_S": n_points,
@@ -225,13 +237,14 @@ def main(argv: list[str] | None = None) -> int:
                     params = {
                         "model": f"{loaded.name}@{loaded.version}",
                         "device": device,
-                        "prior": args.prior,
+                        "prior": prior,
                         "objects": len(objects),
                         "whole_scene": args.whole_scene,
                         "scene_points": n_points,
                         "size": args.size,
                         "threads": torch.get_num_threads(),
                         "solve_threads": estimator.cfg.solve_threads,
+                        "crop_passes": estimator.cfg.crop_passes,
                         "estimator": settings,
                     }
                     for stage in STAGES:
@@ -245,6 +258,23 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(rows, floatfmt=".1f"))
     if args.json:
         write_records(args.json, records)
+    return 0
+
+
+def _main_http(args: argparse.Namespace, priors: list[str], size: tuple[int, int]) -> int:
+    """`--url`: the servers' latency (and throughput) through HTTP, see bench/latency_http.py."""
+    from latency_http import http_rows
+
+    n_objects = max(int(v) for v in args.objects.split(","))
+    scene_objects = args.scene_objects if args.scene_objects is not None else n_objects
+    frames = render_frames(args.models_dir, args.frames, seed=11, size=size, scene_objects=scene_objects)
+    rows, measured = http_rows(args.url, frames, priors, n_objects, args.repeats, args.clients)
+    for label, url in zip("ABCDEFGH", args.url):
+        print(f"server {label}: {url}")
+    print(f"{args.frames} frames {args.size} with {scene_objects} objects, {args.repeats} rounds (interleaved), wall and stage medians in ms")
+    print(format_table(rows, floatfmt=".2f"))
+    if args.json:
+        write_records(args.json, [record("latency_http", params, metric, value) for params, metric, value in measured])
     return 0
 
 

@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator  # noqa: E402
 from fcgf6d.estimator_config import parse_estimator_settings  # noqa: E402
 from fcgf6d.exclusion import excluded_candidates  # noqa: E402
+from fcgf6d.frames import StageTimes  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from fcgf6d.proposals import is_neutral  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
@@ -88,7 +89,7 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
             poses: list[list[float] | None] = []
             supports: list[list[int]] = []
             # The reported confidence of each rank's pose, as `SearchPolicy.solve` reports a chosen one.
-            scorer = policy.object_search(entry, False, {"registration": 0.0})
+            scorer = policy.object_search(entry, False, StageTimes(["registration"]))
             for region in searched:  # the object's proposals, by rank
                 pose = region.best
                 if pose is None:

@@ -76,6 +76,7 @@ class PoseEstimator:
         }
         reported = (self.confidence_model, self.instance_threshold) if ranking else None
         self.policy = SearchPolicy(bundle, self.cfg, self.ranking_model, self._cloud_features, self.ranking_threshold, reported)
+        self.use_threads = self.policy.threads.use  # the engine sends the passes to its device thread
         self.proposal_counts = {
             obj_id: self.cfg.proposals_per_neutral_object if is_neutral(entry.colors.cpu().numpy()) else self.cfg.proposals_per_object
             for obj_id, entry in bundle.objects.items()
@@ -214,7 +215,7 @@ class PoseEstimator:
     def solve(
         self,
         scene: PreparedScene,
-        scene_feats: SceneFeatures | torch.Tensor,
+        scene_feats: SceneFeatures | torch.Tensor | None,
         objects: Sequence[int | str] | None = None,
         detections: Sequence[Detection] = (),
         max_instances: int = 1,
@@ -225,7 +226,9 @@ class PoseEstimator:
         """Poses for the requested objects (all when None) in one prepared frame.
 
         Args:
-            scene: the prepared frame; scene_feats: (M, F) its features on the device.
+            scene: the prepared frame; scene_feats: its features on the device (`scene_features`),
+                or None: the search sends its clouds through the policy's passes itself, and
+                the timings gain "network", "queue" and "batch_size" (`fcgf6d.search_policy`).
             objects: ids or names; unknown ones raise KeyError (the caller validates first).
             detections: boxes restricting the scene points used for their object; objects
                 without one are searched around their proposals when the scene has them.
@@ -243,9 +246,9 @@ class PoseEstimator:
         """
         if isinstance(scene_feats, torch.Tensor):
             scene_feats = SceneFeatures(whole=scene_feats)
-        if scene_feats.whole.shape[0] != scene.points_mm.shape[0]:
+        if scene_feats is not None and scene_feats.whole.shape[0] != scene.points_mm.shape[0]:
             raise ValueError(f"scene_feats has {scene_feats.whole.shape[0]} rows for {scene.points_mm.shape[0]} points")
-        if len(scene_feats.crops) != len(scene.crops):
+        if scene_feats is not None and len(scene_feats.crops) != len(scene.crops):
             raise ValueError(f"{len(scene_feats.crops)} crop features for {len(scene.crops)} crops")
         if max_instances < 1:
             raise ValueError(f"max_instances must be >= 1, got {max_instances}")
@@ -312,13 +315,12 @@ class PoseEstimator:
         return {i: min(MAX_PROPOSALS, n * max(1, wanted(i))) for i, n in self.proposal_counts.items()}
 
     def estimate(self, frame: Frame, **kwargs) -> EstimateResult:
-        """prepare + scene_features + solve for one frame."""
+        """prepare + solve for one frame (the network passes through the policy's passes)."""
         scene = self.prepare(frame, kwargs.get("detections", ()), objects=kwargs.get("objects"), instances=kwargs.get("max_instances", 1))
-        start = time.perf_counter()
-        feats = self.scene_features([scene])[0]
-        network_ms = (time.perf_counter() - start) * 1e3
-        poses, not_found, timings = self.solve(scene, feats, **kwargs)
-        timings = {"preprocess": scene.timings_ms["preprocess"], "network": network_ms, **timings}
+        poses, not_found, timings = self.solve(scene, None, **kwargs)
+        timings = {"preprocess": scene.timings_ms["preprocess"], "network": 0.0, **timings}
+        for extra in ("queue", "batch_size"):
+            timings.pop(extra, None)
         timings["total"] = sum(timings.values())
         return EstimateResult(poses=poses, not_found=not_found, timings_ms=timings)
 

@@ -57,9 +57,16 @@ class EstimatorConfig(BaseModel):
     # uses ("model": the service; a feature it does not name holds its no-evidence value), or
     # every one (`FEATURE_NAMES`: calibration collects them all to fit a new model).
     evidence_features: Literal["model", "all"] = "model"
-    # Objects solved at once in threads (matching, RANSAC and verification of one object per
-    # thread; the RANSAC's CPU ops are single-threaded by design, see ransac_torch).
-    solve_threads: int = Field(1, ge=1, le=64)
+    # Searches run at once in threads (matching, RANSAC and verification of one object's region
+    # per thread; the RANSAC's CPU ops are single-threaded by design, see ransac_torch), beside
+    # the network passes of the device thread (docs/ARCHITECTURE.md, "One request").
+    solve_threads: int = Field(2, ge=1, le=64)
+    # A round's crops go through the scene network in this many consecutive passes, so that the
+    # searches of the first crops overlap the pass of the rest. 1 (one batch per round) on the
+    # 2-core development CPU: with 3, the pass and the searches take the same two cores and each
+    # slows the other as much as the overlap gains (docs/benchmarks.md, "Overlap"); with more
+    # cores than threads it pays.
+    crop_passes: int = Field(1, ge=1, le=16)
     # Detection crops are centred on the median of the box's points, which background and
     # occluders inside the box pull off the object; training centred them on the object. With
     # recentre, each crop's pose gives a second crop centred on the posed model, solved again,

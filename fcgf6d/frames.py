@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +21,7 @@ __all__ = [
     "PreparedScene",
     "SceneCrop",
     "SceneFeatures",
+    "StageTimes",
     "points_in_boxes",
 ]
 
@@ -28,6 +30,25 @@ __all__ = [
 # proposals, proposal_crops, refine, recentre and fallback appear only where they run.
 SOLVE_STAGES = ("proposal_crops", "registration", "refine", "recentre", "fallback")
 ESTIMATE_STAGES = ("preprocess", "proposals", "network", *SOLVE_STAGES)
+
+
+class StageTimes:
+    """One request's stage timings in ms, added to by the searches of several threads at once."""
+
+    def __init__(self, stages: Iterable[str] = ()) -> None:
+        self._ms: dict[str, float] = dict.fromkeys(stages, 0.0)
+        self._lock = threading.Lock()
+
+    def add(self, stage: str, ms: float) -> None:
+        with self._lock:
+            self._ms[stage] = self._ms.get(stage, 0.0) + ms
+
+    def __getitem__(self, stage: str) -> float:
+        return self._ms[stage]
+
+    def as_dict(self) -> dict[str, float]:
+        with self._lock:
+            return dict(self._ms)
 
 
 class Cancelled(Exception):

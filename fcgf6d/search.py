@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -15,7 +15,7 @@ import torch
 from fcgf6d.bundle import ModelBundle, ObjectEntry
 from fcgf6d.estimator_config import EstimatorConfig
 from fcgf6d.exclusion import support_cells
-from fcgf6d.frames import PoseResult, PreparedScene, SceneCrop
+from fcgf6d.frames import PoseResult, PreparedScene, StageTimes
 from fcgf6d.geometry import backproject
 from fcgf6d.matching import mutual_nearest
 from fcgf6d.registration import (
@@ -30,17 +30,25 @@ from fcgf6d.registration import (
     register_hypotheses,
 )
 
-__all__ = ["Best", "CloudFeatures", "ObjectSearch", "more_confident", "pose_result"]
+__all__ = ["Best", "ObjectSearch", "more_confident", "pose_result"]
 
-# A search's most confident candidate: (confidence, R (3, 3), t (3,) mm, evidence, inliers).
-Best = tuple[float, np.ndarray, np.ndarray, np.ndarray, int]
-# The scene network on fresh crops: one (C_i, F) feature tensor per crop, on the device.
-CloudFeatures = Callable[[Sequence[SceneCrop]], list[torch.Tensor]]
+
+@dataclass(frozen=True)
+class Best:
+    """A scored candidate pose of a search: its ranking confidence, R (3, 3), t (3,) mm, the
+    confidence features (`fcgf6d.registration.FEATURE_NAMES` order) and RANSAC's inlier count."""
+
+    confidence: float
+    R: np.ndarray
+    t: np.ndarray
+    evidence: np.ndarray
+    inliers: int
 
 
 class ObjectSearch:
     """Searches for one object: its model arrays, the RANSAC settings and the stage timings (ms)
-    it adds to are shared by every search of a request (instances, regions, extra crops).
+    it adds to are shared by every search of a request (instances, regions, extra crops, from
+    several threads: `StageTimes` is locked).
     `confidence_model` ranks its candidates; `outline` says whether their evidence includes
     ``outline_continuity`` (some confidence of the request scores it, or everything is collected)."""
 
@@ -50,13 +58,12 @@ class ObjectSearch:
         cfg: EstimatorConfig,
         confidence_model: ConfidenceModel,
         entry: ObjectEntry,
-        cloud_features: CloudFeatures,
         refine: bool,
-        timings: dict[str, float],
+        timings: StageTimes,
         outline: bool,
     ) -> None:
         self.bundle, self.cfg, self.confidence_model, self.entry = bundle, cfg, confidence_model, entry
-        self.cloud_features, self.refine, self.timings = cloud_features, refine, timings
+        self.refine, self.timings = refine, timings
         self.obj_points = entry.points_mm.cpu().numpy().astype(np.float64)
         self.obj_normals = entry.normals.cpu().numpy().astype(np.float64)
         self.obj_colors = entry.colors.cpu().numpy().astype(np.float64)
@@ -91,15 +98,15 @@ class ObjectSearch:
         # the depth image supports best; with refine, ICP polishes the most confident few and the
         # best of those wins.
         scored = [self._score(scene, reg, reg.R, reg.t, len(pairs)) for reg in candidates] if candidates[0].ok else []
-        self.timings["registration"] += (time.perf_counter() - start) * 1e3
+        self.timings.add("registration", (time.perf_counter() - start) * 1e3)
         if not scored:
             return None
         if self.refine:
-            order = sorted(range(len(scored)), key=lambda i: -scored[i][0])[: self.cfg.refine_hypotheses]
+            order = sorted(range(len(scored)), key=lambda i: -scored[i].confidence)[: self.cfg.refine_hypotheses]
             start = time.perf_counter()
-            scored = [self._score(scene, candidates[i], *self._refined(scene, scored[i][1], scored[i][2]), len(pairs)) for i in order]
-            self.timings["refine"] += (time.perf_counter() - start) * 1e3
-        return max(scored, key=lambda c: c[0])
+            scored = [self._score(scene, candidates[i], *self._refined(scene, scored[i].R, scored[i].t), len(pairs)) for i in order]
+            self.timings.add("refine", (time.perf_counter() - start) * 1e3)
+        return max(scored, key=lambda c: c.confidence)
 
     def posed_centre(self, pose: PoseResult) -> np.ndarray:
         """(3,) mm: the centre of the model's bounding box under `pose`, where training centred its crops."""
@@ -111,7 +118,7 @@ class ObjectSearch:
         return support_cells(self.obj_points, self.obj_normals, pose.R, pose.t, scene.depth_mm, scene.K, self.tol_mm, self.spacing_mm)
 
     def _score(self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray, n_pairs: int) -> Best:
-        """The candidate (confidence, R, t, evidence, inliers) of the pose (R, t) found by `reg`."""
+        """The scored candidate of the pose (R, t) found by `reg`."""
         features = confidence_features(
             reg,
             self.obj_points,
@@ -127,7 +134,7 @@ class ObjectSearch:
             observation=scene.observation(),
             outline=self.outline,
         )
-        return float(self.confidence_model(features)), R, t, features, reg.inlier_count
+        return Best(float(self.confidence_model(features)), R, t, features, reg.inlier_count)
 
     def with_outline(self, scene: PreparedScene, pose: PoseResult) -> PoseResult:
         """`pose` with the ``outline_continuity`` of its evidence computed (for a pose scored
@@ -136,7 +143,7 @@ class ObjectSearch:
         share = outline_evidence(
             self.obj_points, self.obj_normals, pose.R, pose.t, scene.depth_mm, scene.K, self.tol_mm, self.spacing_mm, scene.observation()
         )
-        self.timings["registration"] += (time.perf_counter() - start) * 1e3
+        self.timings.add("registration", (time.perf_counter() - start) * 1e3)
         evidence = list(pose.evidence)
         evidence[FEATURE_NAMES.index("outline_continuity")] = share
         return dataclasses.replace(pose, evidence=tuple(evidence))
@@ -175,14 +182,13 @@ def more_confident(current: PoseResult | None, challenger: PoseResult | None) ->
 
 def pose_result(entry: ObjectEntry, instance: int, best: Best) -> PoseResult:
     """The PoseResult of a search's best candidate."""
-    confidence, R, t, features, inlier_count = best
     return PoseResult(
         entry.id,
         entry.name,
         instance,
-        np.asarray(R, np.float64),
-        np.asarray(t, np.float64),
-        confidence,
-        int(inlier_count),
-        tuple(float(v) for v in features),
+        np.asarray(best.R, np.float64),
+        np.asarray(best.t, np.float64),
+        best.confidence,
+        int(best.inliers),
+        tuple(float(v) for v in best.evidence),
     )

@@ -1,10 +1,9 @@
 """The engine: the one object that owns the device and the served model.
 
-Request path (all CPU work runs in `cpu_pool` threads, never on the event loop):
-
-    upload slot (bounded, `max_uploads`) -> body read -> admit (bounded, `queue_size`) -> decode
-    -> prepare (CPU) -> queue -> batcher: ONE scene-network pass for up to `max_batch` frames (in
-    the single `device` thread) -> solve per request (CPU pool) -> answer
+The request path is told once, in docs/ARCHITECTURE.md ("One request"). The engine's part: CPU
+work runs in `cpu_pool` threads, never on the event loop; every scene-network pass runs in the one
+device thread (`fcgf6d.passes.DeviceQueue`), which batches the passes that wait together across
+requests (up to `max_batch`), while the searches run in the estimator's search pool.
 
 A request that timed out or whose client left sets its cancel event: it is checked before each
 stage and before each object of the solve, so its thread stops within one object's search.
@@ -26,17 +25,17 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
 
-from fcgf6d.estimator import Detection, PoseResult, PreparedScene, SceneFeatures
+from fcgf6d.estimator import PoseResult
 from fcgf6d.frames import Cancelled
+from fcgf6d.passes import DeviceQueue
 from service.decode import EstimateInput, resolve_detections, resolve_objects
 from service.errors import not_ready, overloaded
 from service.loader import LoadedModel
-from service.logging import log_fields
 from service.metrics import ServiceMetrics
 from service.settings import Settings
 
@@ -53,31 +52,12 @@ LOOP_PROBE_S = 0.1  # the event-loop lag probe's sleep (10 wake-ups a second)
 class EstimateOutcome:
     """What one request gets back: poses (sorted by object id, instance), ids not found, the
     model that answered, and stage timings in ms (preprocess, network, registration, [refine],
-    queue, batch_size)."""
+    queue: its first pass's wait for the device, batch_size: the requests in that pass)."""
 
     model: LoadedModel
     poses: list[PoseResult]
     not_found: list[int]
     timings_ms: dict[str, float]
-
-
-@dataclass
-class _Job:
-    model: LoadedModel
-    scene: PreparedScene
-    objects: list[int]
-    detections: list[Detection]
-    max_instances: int
-    min_confidence: float
-    refine: bool
-    future: asyncio.Future[EstimateOutcome]
-    cancel: threading.Event = field(default_factory=threading.Event)
-    enqueued_at: float = field(default_factory=time.perf_counter)
-
-    @property
-    def abandoned(self) -> bool:
-        """Answered already (e.g. failed) or given up by its request: no more work for it."""
-        return self.future.done() or self.cancel.is_set()
 
 
 def lower_thread_priority(nice: int) -> None:
@@ -118,14 +98,18 @@ class Engine:
         self._reserved_mb = 0.0  # predicted MiB and seconds of the running requests (reserve)
         self._reserved_s = 0.0
         self._service_s: float | None = None  # moving average of an admitted request's time
-        self._queue: asyncio.Queue[_Job] | None = None
-        self._worker: asyncio.Task[None] | None = None
-        self._solving: set[asyncio.Task[None]] = set()
+        # The device thread (started at its first pass); requests are served from start() to stop().
+        self.device = DeviceQueue(
+            max_batch=settings.max_batch,
+            batch_wait_ms=settings.batch_wait_ms,
+            torch_threads=settings.cpu_threads,
+            initializer=lambda: lower_thread_priority(settings.compute_nice),
+            on_pass=self._on_pass,
+        )
+        self._running = False
         self._refreeze: asyncio.TimerHandle | None = None  # the heap's next freeze after a reload
         self._lag_probe: asyncio.Task[None] | None = None
-        nice = (settings.compute_nice,)
-        self.cpu_pool = ThreadPoolExecutor(settings.solve_workers, "pose-cpu", lower_thread_priority, nice)
-        self.device_pool = ThreadPoolExecutor(1, "pose-device", lower_thread_priority, nice)
+        self.cpu_pool = ThreadPoolExecutor(settings.solve_workers, "pose-cpu", lower_thread_priority, (settings.compute_nice,))
         self.not_ready_reason = "the model is loading"
 
     # ------------------------------------------------------------------ model
@@ -137,6 +121,7 @@ class Engine:
     def swap(self, model: LoadedModel) -> LoadedModel | None:
         """Serve `model` from now on (atomic: one reference assignment); returns the old one."""
         old = self._model
+        self._use_device(model)
         self._model = model
         previous = (old.name, old.version) if old is not None else None
         self.metrics.set_model(model.name, model.version, previous)
@@ -282,35 +267,41 @@ class Engine:
         )
         if scene.network_points < MIN_SCENE_POINTS:  # e.g. everything beyond max_depth_mm
             return EstimateOutcome(model, [], objects, {**nothing, "preprocess": scene.timings_ms.get("preprocess", 0.0)})
-        if self._queue is None:
+        if not self._running:
             raise not_ready("the engine is not running (starting or shutting down)")
-        job = _Job(
-            model=model,
-            scene=scene,
+        # The solve sends its clouds to the device thread (self.device) and searches each object
+        # as its pass comes back; the model it was prepared with answers, whatever swapped meanwhile.
+        poses, not_found, timings = await self.run_cpu(
+            _unless_cancelled,
+            cancel,
+            model.estimator.solve,
+            scene,
+            None,
             objects=objects,
             detections=detections,
             max_instances=request.max_instances,
             min_confidence=request.min_confidence,
             refine=request.refine,
-            future=asyncio.get_running_loop().create_future(),
-            cancel=cancel,
+            should_stop=cancel.is_set,
         )
-        if cancel.is_set():
-            raise Cancelled("the request was given up before its network pass")
-        try:
-            self._queue.put_nowait(job)
-        except asyncio.QueueFull:
-            self.metrics.rejected.labels(reason="overloaded").inc()
-            raise overloaded("the network queue is full; retry after the Retry-After delay", self.settings.retry_after_s) from None
-        self.metrics.queue_depth.set(self._queue.qsize())
-        return await job.future
+        timings = {"preprocess": scene.timings_ms.get("preprocess", 0.0), "network": 0.0, **timings}
+        return EstimateOutcome(model, sorted(poses, key=lambda p: (p.object_id, p.instance)), sorted(not_found), timings)
+
+    def _on_pass(self, requests: int, pass_ms: float, waiting: int) -> None:
+        """After each network pass (in the device thread): its batch size and the queue left."""
+        self.metrics.batch_size.observe(requests)
+        self.metrics.queue_depth.set(waiting)
 
     def start(self) -> None:
-        """Start the batcher and the event-loop lag probe (call from the running event loop)."""
-        if self._worker is None:
-            self._queue = asyncio.Queue(maxsize=self.settings.queue_size)
-            self._worker = asyncio.create_task(self._batcher(), name="pose-batcher")
+        """Start the device thread and the event-loop lag probe (call from the running event loop)."""
+        if not self._running:
+            self._running = True
             self._lag_probe = asyncio.create_task(self._probe_loop_lag(), name="pose-loop-lag")
+
+    def _use_device(self, model: LoadedModel) -> None:
+        """Send `model`'s network passes to the device thread, its searches to niced threads."""
+        nice = self.settings.compute_nice
+        model.estimator.use_threads(self.device, lambda: lower_thread_priority(nice))
 
     async def _probe_loop_lag(self) -> None:
         """Observe how late the loop wakes from a `LOOP_PROBE_S` sleep: the time every request
@@ -321,7 +312,7 @@ class Engine:
             self.metrics.loop_lag.observe(max(0.0, time.perf_counter() - start - LOOP_PROBE_S))
 
     async def stop(self) -> None:
-        """Stop the batcher, fail what is still queued (503), wait for solves, free the threads."""
+        """Fail the passes still waiting for the device (503), stop the probe, free the threads."""
         if self._refreeze is not None:
             self._refreeze.cancel()
         if self._lag_probe is not None:
@@ -329,105 +320,9 @@ class Engine:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._lag_probe
             self._lag_probe = None
-        if self._worker is not None:
-            self._worker.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._worker
-            self._worker = None
-        queue, self._queue = self._queue, None
-        while queue is not None and not queue.empty():
-            job = queue.get_nowait()
-            if not job.future.done():
-                job.future.set_exception(not_ready("the server is shutting down"))
-        if self._solving:
-            await asyncio.gather(*self._solving, return_exceptions=True)
+        self._running = False
+        self.device.close(not_ready("the server is shutting down"))
         self.cpu_pool.shutdown(wait=False, cancel_futures=True)
-        self.device_pool.shutdown(wait=False, cancel_futures=True)
-
-    async def _next_batch(self, queue: asyncio.Queue[_Job]) -> list[_Job]:
-        jobs = [await queue.get()]
-        deadline = time.perf_counter() + self.settings.batch_wait_ms / 1e3
-        while len(jobs) < self.settings.max_batch:
-            try:
-                jobs.append(queue.get_nowait())
-                continue
-            except asyncio.QueueEmpty:
-                pass
-            remaining = deadline - time.perf_counter()
-            if remaining <= 0:
-                break
-            try:
-                jobs.append(await asyncio.wait_for(queue.get(), remaining))
-            except asyncio.TimeoutError:
-                break
-        self.metrics.queue_depth.set(queue.qsize())
-        return [job for job in jobs if not job.abandoned]  # drop requests that timed out or left meanwhile
-
-    async def _batcher(self) -> None:
-        assert self._queue is not None
-        queue = self._queue
-        while True:
-            jobs = await self._next_batch(queue)
-            # Jobs prepared before a swap stay with their model (its preprocessing made their scene).
-            groups: dict[int, list[_Job]] = {}
-            for job in jobs:
-                groups.setdefault(id(job.model), []).append(job)
-            for group in groups.values():
-                await self._run_group(group)
-
-    async def _run_group(self, group: list[_Job]) -> None:
-        """One network pass for `group` (same model), then one solve task per job; a failure
-        fails these requests (500), never the batcher."""
-        model = group[0].model
-        start = time.perf_counter()
-        try:
-            feats = await asyncio.get_running_loop().run_in_executor(
-                self.device_pool, model.estimator.scene_features, [job.scene for job in group]
-            )
-            if len(feats) != len(group):
-                raise RuntimeError(f"scene_features returned {len(feats)} results for {len(group)} frames")
-        except Exception as exc:
-            log.exception("scene network pass failed", extra=log_fields(batch_size=len(group)))
-            for job in group:
-                if not job.future.done():
-                    job.future.set_exception(exc)
-            return
-        network_ms = (time.perf_counter() - start) * 1e3
-        self.metrics.batch_size.observe(len(group))
-        for job, job_feats in zip(group, feats):
-            task = asyncio.create_task(self._solve(job, job_feats, network_ms, len(group), start))
-            self._solving.add(task)
-            task.add_done_callback(self._solving.discard)
-
-    async def _solve(self, job: _Job, feats: SceneFeatures, network_ms: float, batch_size: int, pass_start: float) -> None:
-        if job.abandoned:
-            return
-        try:
-            poses, not_found, timings = await self.run_cpu(
-                job.model.estimator.solve,
-                job.scene,
-                feats,
-                objects=job.objects,
-                detections=job.detections,
-                max_instances=job.max_instances,
-                min_confidence=job.min_confidence,
-                refine=job.refine,
-                should_stop=job.cancel.is_set,
-            )
-        except Exception as exc:  # Cancelled included: the request gave up
-            if not job.future.done():
-                job.future.set_exception(exc)
-            return
-        timings = {
-            "preprocess": job.scene.timings_ms.get("preprocess", 0.0),
-            "network": network_ms,
-            **timings,
-            "queue": (pass_start - job.enqueued_at) * 1e3,
-            "batch_size": batch_size,
-        }
-        poses = sorted(poses, key=lambda p: (p.object_id, p.instance))
-        if not job.future.done():
-            job.future.set_result(EstimateOutcome(job.model, poses, sorted(not_found), timings))
 
 
 def _unless_cancelled(cancel: threading.Event, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:

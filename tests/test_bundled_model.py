@@ -291,3 +291,38 @@ def test_republishing_a_version_keeps_its_networks_and_preprocessing(tmp_path, c
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
     assert target.list_versions("lmo") == [version]
+
+
+@pytest.mark.slow
+def test_the_device_thread_and_the_search_pool_change_no_answer(bundle, fresh_frames) -> None:
+    """The service's way (round 0's passes through a device thread in `crop_passes` parts, the
+    searches in two threads as each part comes back) gives the poses, confidences and not-found
+    ids of the one-pass, one-thread search, with boxes and without (to float rounding: a crop's
+    features depend on the pass it went through by ~3e-7)."""
+    from fcgf6d.passes import DeviceQueue
+
+    serial = PoseEstimator(bundle, EstimatorConfig(solve_threads=1, crop_passes=1))
+    overlapped = PoseEstimator(bundle, EstimatorConfig(solve_threads=2, crop_passes=3))
+    queue = DeviceQueue(torch_threads=1)
+    overlapped.use_threads(queue)
+    checked = 0
+    for frame in fresh_frames[:2]:
+        rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
+        boxes = [Detection(i.obj_id, gt_box(np.asarray(i.mask_visib))) for i in frame.instances if i.visib_fract >= 0.5]
+        for objects, detections in ((sorted({d.object_id for d in boxes}), boxes), ([1, 5, 8, 9], [])):
+            answers = []
+            for estimator, precomputed in ((serial, True), (overlapped, False)):
+                scene = estimator.prepare(rgbd, detections, objects=objects)
+                feats = estimator.scene_features([scene])[0] if precomputed else None
+                poses, not_found, timings = estimator.solve(scene, feats, objects=objects, detections=detections)
+                answers.append((poses, not_found))
+            (one, missed), (other, missed_too) = answers
+            assert [(p.object_id, p.instance) for p in one] == [(p.object_id, p.instance) for p in other] and missed == missed_too
+            for a, b in zip(one, other):  # features of crops passed apart differ by ~3e-7 (summation order)
+                assert abs(a.confidence - b.confidence) < 1e-4
+                np.testing.assert_allclose(a.R, b.R, atol=1e-5)
+                np.testing.assert_allclose(a.t, b.t, atol=1e-2)
+            assert timings["network"] > 0 and timings["batch_size"] == 1  # the overlapped solve timed its own passes
+            checked += len(one)
+    queue.close()
+    assert checked >= 8

@@ -374,13 +374,15 @@ def _count_policy_passes(estimator: PoseEstimator) -> list[list[int]]:
         passes.append([c.object_id for c in clouds])
         return network(clouds)
 
-    estimator.policy.cloud_features = counted
+    estimator.policy.network = counted
     return passes
 
 
-def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
+@pytest.mark.parametrize("crop_passes", [1, 3])
+def test_each_round_of_extra_crops_goes_through_in_crop_passes(scene, crop_passes: int) -> None:
     """The crops a round asks for (a doubtful box's fallback crops, an unsettled unboxed object's
-    next proposal) go through the scene network together, in one batched pass per round."""
+    next proposal) go through the scene network together: one batched pass per round with
+    `crop_passes` 1, at most that many consecutive passes otherwise (the searches overlap them)."""
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(8))
     det = _box_of_most_visible(frame, twice)
@@ -396,6 +398,7 @@ def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
         proposals_per_object=2,
         proposals_per_neutral_object=2,
         proposal_stop_confidence=1.0,
+        crop_passes=crop_passes,
     )
     estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
     prepared = estimator.prepare(rgbd, [det], objects=[twice, other])
@@ -408,8 +411,8 @@ def test_each_round_of_extra_crops_is_one_network_pass(scene) -> None:
     passes = _count_policy_passes(estimator)
     _, _, timings = estimator.solve(prepared, feats, objects=[twice, other], detections=[det])
     fallback_crops = len(cfg.fallback_ray_quantiles) + len(cfg.fallback_depth_bands)
-    assert len(passes) == 1, passes  # fallback and the next proposal, in one pass
-    assert sorted(passes[0]) == sorted([twice] * fallback_crops + [other]), passes
+    assert 1 <= len(passes) <= crop_passes, passes  # fallback and the next proposal, in one round
+    assert sorted(i for p in passes for i in p) == sorted([twice] * fallback_crops + [other]), passes
     assert timings["fallback"] > 0.0 and timings["proposal_crops"] > 0.0
 
 

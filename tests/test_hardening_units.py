@@ -11,6 +11,7 @@ import threading
 
 import numpy as np
 import pytest
+import torch
 
 from fcgf6d.geometry import voxelize
 from model_store import ModelStore, NotFound
@@ -103,23 +104,33 @@ def test_dangling_alias_is_an_error_not_latest(tmp_path, publish_tiny_model):
         resolve_served(store, "lmo@production", True)
 
 
-def test_solve_stops_when_asked(service_server, rendered_frames):
+def test_solve_stops_when_asked(service_server, rendered_frames, monkeypatch):
     from fcgf6d.estimator import Frame
     from fcgf6d.frames import Cancelled
+    from fcgf6d.search import ObjectSearch
 
     estimator = service_server.engine.model.estimator
     frame = rendered_frames[0]
     scene = estimator.prepare(Frame(frame.rgb, frame.depth, frame.K, 1.0))
     feats = estimator.scene_features([scene])[0]
     calls: list[int] = []
+    searched: set[int] = set()
+    best = ObjectSearch.best
+
+    def spied(self, *args, **kwargs):  # the real search, noting whose it is
+        searched.add(self.entry.id)
+        return best(self, *args, **kwargs)
 
     def stop_after_two() -> bool:
         calls.append(1)
         return len(calls) > 2
 
+    monkeypatch.setattr(ObjectSearch, "best", spied)
     with pytest.raises(Cancelled):
         estimator.solve(scene, feats, objects=None, should_stop=stop_after_two)
-    assert len(calls) == 3  # checked before each object; the third object was never searched
+    # Checked before each object (in the search threads at once): once it said stop, no other
+    # object was searched.
+    assert len(calls) >= 3 and len(searched) == 2, (len(calls), searched)
     poses, not_found, _ = estimator.solve(scene, feats, objects=[1], should_stop=lambda: False)
     assert len(poses) + len(not_found) == 1
 
@@ -160,7 +171,6 @@ def test_retry_after_follows_the_queue():
     finally:
         engine._admitted = 0
         engine.cpu_pool.shutdown()
-        engine.device_pool.shutdown()
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
@@ -174,16 +184,23 @@ def test_compute_threads_run_below_the_event_loop():
     base = own_nice()
     if base >= 19:
         pytest.skip("this process already runs at the lowest priority")
+    def network_nice(clouds) -> list[torch.Tensor]:  # stands in for a pass: runs where passes run
+        return [torch.tensor([own_nice()])]
+
+    class Cloud:
+        coords = np.zeros((1, 3), np.int32)
+
     engine = Engine(Settings(solve_workers=1, compute_nice=5), ServiceMetrics())
     level = Engine(Settings(solve_workers=1, compute_nice=0), ServiceMetrics())
     try:
         assert engine.cpu_pool.submit(own_nice).result() == min(19, base + 5)
-        assert engine.device_pool.submit(own_nice).result() == min(19, base + 5)
+        assert int(engine.device.submit(network_nice, [Cloud()]).result(10).features[0]) == min(19, base + 5)
         assert level.cpu_pool.submit(own_nice).result() == base
         assert own_nice() == base  # the caller (the event loop's thread) keeps its priority
     finally:
-        for pool in (engine.cpu_pool, engine.device_pool, level.cpu_pool, level.device_pool):
-            pool.shutdown()
+        for eng in (engine, level):
+            eng.cpu_pool.shutdown()
+            eng.device.close()
 
 
 def test_freeze_heap_takes_the_live_objects_out_of_the_collectors_reach():

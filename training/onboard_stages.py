@@ -48,6 +48,9 @@ class Budget(BaseModel):
     eval_frames: int | None = Field(None, ge=1, description="held-out frames evaluated with and without boxes (None: all)")
     estimator: dict[str, Any] = Field(default_factory=dict, description="estimator settings over the --init version's tuned ones")
     render_workers: int = Field(2, ge=1, description="processes rendering scenes")
+    train_free_rotation_prob: float = Field(
+        0.5, ge=0, le=1, description="share of training objects turned uniformly at random (users meet objects lying and upside down)"
+    )
 
 
 # Sizes measured on the 2-core development CPU (docs/own_objects.md has each stage's time).
@@ -102,23 +105,26 @@ class Job:
         return self.work.joinpath(*parts)
 
 
-def _synth_config(job: Job, free_rotation: bool = False) -> dict[str, Any]:
+def _synth_config(job: Job, free_rotation_prob: float | None = None) -> dict[str, Any]:
     from training.synth.config import SynthConfig
 
     cfg = SynthConfig()
     data = cfg.model_dump()
     if job.budget.image_size is not None:
         data["camera"] = cfg.camera.scaled(*job.budget.image_size).model_dump()
-    if free_rotation:
-        data["layout"]["free_rotation_prob"] = 1.0
+    if free_rotation_prob is not None:
+        data["layout"]["free_rotation_prob"] = free_rotation_prob
     return data
 
 
-def _render(job: Job, out: Path, scenes: int, frames: int, seed: int, free_rotation: bool = False) -> dict[str, Any]:
+def _render(
+    job: Job, out: Path, scenes: int, frames: int, seed: int, free_rotation_prob: float | None = None
+) -> dict[str, Any]:
+    """Render one split; ``free_rotation_prob`` None keeps the renderer's default (the upright held-out split)."""
     from training.synth.config import SynthConfig
     from training.synth.writer import render_split
 
-    cfg = SynthConfig.model_validate({**_synth_config(job, free_rotation), "frames_per_scene": frames})
+    cfg = SynthConfig.model_validate({**_synth_config(job, free_rotation_prob), "frames_per_scene": frames})
     return render_split(job.models, out, scenes, seed, cfg, workers=job.budget.render_workers, progress=True, desc=f"render {out.name}")
 
 
@@ -140,13 +146,14 @@ def _merge_scenes(parts: list[Path], out: Path) -> None:
 
 def stage_render(job: Job) -> dict[str, Any]:
     """Training, calibration and held-out frames; half the held-out scenes turn every object
-    uniformly at random (the rest rest upright, as most training scenes do)."""
+    uniformly at random (the rest stand mostly upright, with the renderer's default share turned)."""
     b = job.budget
-    _render(job, job.path("splits", "train"), b.train_scenes, b.train_frames_per_scene, SEEDS["train"])
-    _render(job, job.path("splits", "calib"), b.calib_scenes, b.calib_frames_per_scene, SEEDS["calib"])
+    turned = b.train_free_rotation_prob
+    _render(job, job.path("splits", "train"), b.train_scenes, b.train_frames_per_scene, SEEDS["train"], turned)
+    _render(job, job.path("splits", "calib"), b.calib_scenes, b.calib_frames_per_scene, SEEDS["calib"], turned)
     free, upright = job.path("splits", "heldout_free"), job.path("splits", "heldout_upright")
     half = b.heldout_scenes // 2
-    _render(job, free, half, b.heldout_frames_per_scene, SEEDS["heldout_free"], free_rotation=True)
+    _render(job, free, half, b.heldout_frames_per_scene, SEEDS["heldout_free"], free_rotation_prob=1.0)
     _render(job, upright, b.heldout_scenes - half, b.heldout_frames_per_scene, SEEDS["heldout"])
     _merge_scenes([free, upright], job.path("splits", "heldout"))
     return {"splits": {k: str(job.path("splits", k)) for k in ("train", "calib", "heldout")}}

@@ -1,0 +1,198 @@
+"""The later rounds of a search: what each region's plan asks for, and how a round runs.
+
+`fcgf6d.search_policy` (its module doc tells the rule) searches round 0 and starts a plan per
+region; `run_plans` drives them: each round cuts every crop the plans asked for, sends them
+through the network (`SearchPolicy.submit`) and searches each as its pass comes back.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Generator, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from fcgf6d.bundle import ObjectEntry
+from fcgf6d.crops import cut_crop, fallback_centres, in_box_region
+from fcgf6d.frames import Cancelled, Detection, PoseResult, PreparedScene, SceneCrop, StageTimes
+from fcgf6d.passes import PassResult, split_passes
+from fcgf6d.proposals import proposal_box
+from fcgf6d.search import ObjectSearch, more_confident, pose_result
+
+if TYPE_CHECKING:
+    from fcgf6d.search_policy import SearchPolicy
+
+__all__ = ["Box", "CropRequest", "Plan", "Region", "SearchRequest", "box_plan", "poses_of", "proposal_plan", "run_plans"]
+
+Box = tuple[float, float, float, float]
+
+
+@dataclass
+class Region:
+    """One place an object may be: its best pose so far, and further instances found in it."""
+
+    entry: ObjectEntry
+    bbox: Box | None  # None: the whole scene
+    crop: SceneCrop | None  # the first crop searched (None: whole-scene points)
+    best: PoseResult | None = None
+    extra: list[PoseResult] = field(default_factory=list)
+
+    def offer(self, pose: PoseResult | None) -> None:
+        self.best = more_confident(self.best, pose)
+
+
+@dataclass
+class CropRequest:
+    """A crop a plan asks for: of the object's `bbox` around `centre_mm`, counted in `stage`;
+    its pose is offered to `region`."""
+
+    entry: ObjectEntry
+    bbox: Box
+    centre_mm: np.ndarray
+    stage: str
+    region: Region
+
+
+# A region's plan: yields the crops it wants next, receives each one's pose (None: no pose).
+Plan = Generator[list[CropRequest], list[PoseResult | None], None]
+
+
+@dataclass
+class SearchRequest:
+    """One solve's per-request state."""
+
+    scene: PreparedScene
+    max_instances: int
+    min_confidence: float
+    searches: dict[int, ObjectSearch]
+    timings: StageTimes
+    should_stop: Callable[[], bool] | None
+    regions: dict[int, list[Region]] = field(default_factory=dict)
+    proposal_objects: list[int] = field(default_factory=list)  # searched without boxes
+    excluded: set[int] = field(default_factory=set)  # id() of poses scene exclusion removed
+    # id(pose) -> (the pose, its support_cells); holding the pose keeps its id from being reused
+    supports: dict[int, tuple[PoseResult, np.ndarray]] = field(default_factory=dict)
+    first_passes: list[Future[PassResult]] = field(default_factory=list)  # round 0's, in submission order
+
+    def stop_if_asked(self, where: str) -> None:
+        if self.should_stop is not None and self.should_stop():
+            raise Cancelled(f"the search stopped {where}")
+
+
+def proposal_plan(policy: SearchPolicy, request: SearchRequest, entry: ObjectEntry, proposals: list) -> Plan:
+    """The object's later-ranked proposals, one per round, while it is unsettled."""
+    regions = request.regions[entry.id]
+    stop = policy.cfg.proposal_stop_confidence
+    for rank, proposal in enumerate(proposals):
+        if rank > 0:
+            settled = any(r.best is not None and r.best.confidence >= stop and id(r.best) not in request.excluded for r in regions)
+            if (request.max_instances == 1 and settled) or proposal.score < policy.cfg.proposal_min_score:
+                return  # proposals come best-scored first: the rest have less colour evidence still
+            regions.append(Region(entry, proposal.bbox, None))
+            yield [CropRequest(entry, proposal.bbox, proposal.centre_mm, "proposal_crops", regions[-1])]
+        elif not regions:
+            continue
+        region = regions[-1]
+        if policy.cfg.proposal_recentre and region.best is not None and region.best.confidence < stop:
+            centre = request.searches[entry.id].posed_centre(region.best)
+            bbox = proposal_box(centre, entry.diameter_mm, request.scene.K, request.scene.depth_mm.shape, policy.cfg.proposal.box_radius)
+            yield [CropRequest(entry, bbox, centre, "proposal_crops", region)]
+
+
+def box_plan(policy: SearchPolicy, request: SearchRequest, region: Region) -> Plan:
+    """Re-centred and fallback crops of one box region (see the module doc)."""
+    search, scene = request.searches[region.entry.id], request.scene
+    assert region.crop is not None and region.bbox is not None and scene.crop_source is not None
+    diameter = region.entry.diameter_mm
+    if policy.cfg.recentre and region.best is not None:
+        centre = search.posed_centre(region.best)
+        crop_centre = region.crop.centre_mm
+        if crop_centre is None or np.linalg.norm(centre - crop_centre) >= policy.cfg.recentre_min_shift * diameter:
+            yield [CropRequest(region.entry, region.bbox, centre, "recentre", region)]
+    floor = max(policy.ranking_threshold, request.min_confidence)
+    if not policy.cfg.fallback or (region.best is not None and region.best.confidence >= floor):
+        return
+    points_mm, _, pixels = scene.crop_source
+    centres = fallback_centres(
+        points_mm,
+        pixels,
+        region.bbox,
+        scene.K,
+        diameter,
+        policy.cfg.fallback_ray_quantiles,
+        policy.cfg.fallback_depth_bands,
+    )
+    poses = yield [CropRequest(region.entry, region.bbox, c, "fallback", region) for c in centres]
+    found = [p for p in poses if p is not None]
+    if policy.cfg.recentre and found:
+        yield [CropRequest(region.entry, region.bbox, search.posed_centre(p), "fallback", region) for p in found]
+
+
+def run_plans(policy: SearchPolicy, request: SearchRequest, plans: list[Plan]) -> None:
+    """Drive the plans round by round: each round's crops in one network pass, then searched;
+    every pose is offered to its region (and scene exclusion redone) before the plans see them."""
+    asks = [(plan, wanted) for plan in plans if (wanted := _advance(plan, None))]
+    rounds = 0
+    while asks:
+        rounds += 1
+        request.stop_if_asked(f"before round {rounds}")
+        jobs = [(plan, ask) for plan, wanted in asks for ask in wanted]
+        poses = search_fresh_crops(policy, request, [ask for _, ask in jobs])
+        by_plan: dict[int, list[PoseResult | None]] = {}
+        for (plan, ask), pose in zip(jobs, poses):
+            ask.region.offer(pose)
+            by_plan.setdefault(id(plan), []).append(pose)
+        policy.exclude(request)
+        asks = [(plan, wanted) for plan, _ in asks if (wanted := _advance(plan, by_plan[id(plan)]))]
+
+
+def search_fresh_crops(policy: SearchPolicy, request: SearchRequest, asks: list[CropRequest]) -> list[PoseResult | None]:
+    """Cut each asked crop from the full-resolution cloud, put them through the network in
+    `crop_passes` passes, and search each as its pass comes back: a pose (instance 0) or None
+    per ask."""
+    assert request.scene.crop_source is not None
+    crops: list[SceneCrop | None] = []
+    for ask in asks:
+        start = time.perf_counter()
+        rng = np.random.default_rng(policy.cfg.seed)  # the same crop for the same centre, whatever ran before
+        det = Detection(ask.entry.id, ask.bbox)
+        crops.append(cut_crop(*request.scene.crop_source, None, det, policy.bundle, rng, centre=ask.centre_mm))
+        request.timings.add(ask.stage, (time.perf_counter() - start) * 1e3)
+    cut = [k for k, c in enumerate(crops) if c is not None and c.in_box.any()]
+    ready: dict[int, tuple[Future[PassResult], int, float]] = {}
+    for group in split_passes(cut, [len(crops[k].coords) for k in cut], policy.cfg.crop_passes):
+        future = policy.submit(request, [crops[k] for k in group])
+        voxels = sum(len(crops[k].coords) for k in group)
+        ready.update({k: (future, n, len(crops[k].coords) / voxels) for n, k in enumerate(group)})
+
+    def search_one(k: int) -> PoseResult | None:
+        if k not in ready:
+            return None
+        future, n, share = ready[k]
+        done = future.result()
+        entry = asks[k].entry
+        request.timings.add(asks[k].stage, done.network_ms * share)  # the pass, shared by voxel count
+        request.stop_if_asked(f"before a crop of object {entry.id}")
+        region_mm, region_feats, _ = in_box_region(crops[k], done.features[n])  # type: ignore[arg-type]
+        best = request.searches[entry.id].best(request.scene, region_mm, region_feats, np.arange(len(region_mm)))
+        return None if best is None else pose_result(entry, 0, best)
+
+    # Each search is independent and seeded alike: the same poses in any thread.
+    return policy.threads.map(search_one, list(range(len(asks))))
+
+
+def poses_of(regions: Sequence[Region]) -> list[PoseResult]:
+    """Every pose the regions found (each one's best, then its further instances)."""
+    return [p for r in regions for p in (r.best, *r.extra) if p is not None]
+
+
+def _advance(plan: Plan, poses: list[PoseResult | None] | None) -> list[CropRequest]:
+    """The plan's next asks after it receives `poses` (None: start it); [] once it is done."""
+    try:
+        wanted = next(plan) if poses is None else plan.send(poses)
+    except StopIteration:
+        return []
+    return wanted
