@@ -46,7 +46,10 @@ def cut_crop(
     if centre is None:
         centre = det.centre_mm if det.centre_mm is not None else np.median(points_mm[in_box], axis=0)
     radius = float(pre.crop_factor) * entry.diameter_mm
-    inside = np.flatnonzero(((points_mm - centre) ** 2).sum(1) <= radius**2)
+    # A slab in depth first (one column, a slightly wider bound: never loses a point of the
+    # ball), then the ball test on the few points left: the same points as testing all of them.
+    slab = np.flatnonzero(np.abs(points_mm[:, 2] - centre[2]) <= radius * (1.0 + 1e-9))
+    inside = slab[((points_mm[slab] - centre) ** 2).sum(1) <= radius**2]
     if coords is None:
         vox = voxelize(points_mm[inside], pre.voxel_mm, mode="random", rng=rng)
         sel = sample_indices(len(vox.representative), pre.scene_points, rng)

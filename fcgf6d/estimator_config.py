@@ -8,8 +8,9 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from fcgf6d.proposals import ProposalConfig
+from fcgf6d.registration import RegistrationConfig
 
-__all__ = ["MAX_PROPOSALS", "EstimatorConfig", "merge_settings", "parse_estimator_settings"]
+__all__ = ["MAX_PROPOSALS", "EstimatorConfig", "changed_settings", "merge_settings", "parse_estimator_settings"]
 
 MAX_PROPOSALS = 16  # an object's proposals at most, however many instances it is asked for
 
@@ -17,104 +18,75 @@ MAX_PROPOSALS = 16  # an object's proposals at most, however many instances it i
 class EstimatorConfig(BaseModel):
     """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint.
 
-    The defaults are `lmo@14`'s search (production, `lmo@19`, also sets `proposal.box_radius` 0.4,
-    `proposals_per_neutral_object` 5, `proposals_per_instance`, `proposal_stop_confidence` 0.95 and
-    `proposal_exclusion_share` 0.2 in its manifest); a
-    checkpoint's manifest (`estimator`) narrows them for that model, and the service's settings
-    (`POSE_ESTIMATOR__*`) win over both, field by field. Until lmo@13 the defaults were the paper's (10,000 uniform iterations, mutual matches, one hypothesis, no
-    fallback): versions whose manifests left such a field unset now run with these (lmo@1-9 fall
-    back, lmo@1-2 sample compatible triples, lmo@1 verifies 8 hypotheses).
+    The defaults are production's search (`lmo@20`): the one place they are written, with the
+    RANSAC knobs taken from `RegistrationConfig` and the proposal ones in `ProposalConfig`. A
+    checkpoint's manifest (`estimator`) records what differs for that model, and the service's
+    settings (`POSE_ESTIMATOR__*`) win over both, field by field. How each default was chosen, and
+    what older versions ran with, is in docs/estimator_settings.md.
     """
 
     model_config = ConfigDict(extra="forbid")
 
     registration_backend: str = Field("torch", pattern="^(torch|open3d)$")
-    # Most searches stop earlier (RANSAC's adaptive bound); on both tune splits 1,500 gave the same
-    # ADD(S)-0.1d as 3,000 with boxes and without (lmo@14, docs/detection_free.md).
-    ransac_iterations: int = Field(1_500, ge=10)
+    ransac_iterations: int = Field(RegistrationConfig.model_fields["max_iterations"].default, ge=10)
     inlier_voxels: float = Field(2.0, gt=0, description="RANSAC inlier distance in voxels")
     matching_budget_mb: float = Field(64.0, gt=0)
-    # Points of one scene-network pass: a request's crops (and a batch's frames) go through in
-    # passes of at most this many, so that the activations of a 64-box request cannot take
-    # gigabytes at once (docs/service.md, "Cost model"). A bigger cloud goes alone.
+    # A request's crops (and the waiting passes of other requests) go through in passes of at
+    # most this many points, so that a 64-box request's activations cannot take gigabytes at once
+    # (docs/service.md, "Cost model"). A bigger cloud goes alone.
     network_pass_points: int = Field(120_000, ge=1)
-    # 1 = mutual nearest neighbours (the paper); k > 1 keeps each object point's k nearest scene
-    # points (for weaker features: k = 8 doubled ADD(S)-0.1d of the CPU demo model on its
-    # calibration renders, so its checkpoint records it, see PoseEstimator).
+    # 1 = mutual nearest neighbours (the paper); k > 1 keeps each object point's k nearest scene points.
     matching_top_k: int = Field(8, ge=1)
-    # > 1: RANSAC keeps this many distinct poses and the one of highest confidence (visible-surface
-    # agreement with the depth, inliers, residuals) wins; 1 = the pose with most inliers (paper).
-    hypotheses: int = Field(8, ge=1, le=64)
-    # With refine: ICP on this many of the most confident candidates, then the best refined one
-    # wins. All of them by default: on the held-out split ICP on all 8 gave 0.39 ADD(S)-0.1d
-    # against 0.37 unrefined at 3x the time, while ICP on the top 1-4 gained nothing.
+    # > 1: RANSAC keeps this many distinct poses and the most confident one wins; 1: most inliers (paper).
+    hypotheses: int = Field(RegistrationConfig.model_fields["hypotheses"].default, ge=1, le=64)
+    # With refine: ICP on this many of the most confident candidates; the best refined one wins.
     refine_hypotheses: int = Field(64, ge=1, le=64)
-    # "compatible": RANSAC draws distance-compatible triples (fcgf6d.registration.sampling);
-    # with top-8 matching in crops it lifted ADD(S)-0.1d on the calibration split from 0.37 to
-    # 0.46-0.50 (lmo@2 networks, GT boxes, three RANSAC seeds).
-    sampling: Literal["uniform", "compatible"] = "compatible"
+    # "compatible": RANSAC draws distance-compatible triples (fcgf6d.registration.sampling).
+    sampling: Literal["uniform", "compatible"] = RegistrationConfig.model_fields["sampling"].default
     # The confidence features a scored pose computes: those the checkpoint's confidence model
     # uses ("model": the service; a feature it does not name holds its no-evidence value), or
     # every one (`FEATURE_NAMES`: calibration collects them all to fit a new model).
     evidence_features: Literal["model", "all"] = "model"
-    # Searches run at once in threads (matching, RANSAC and verification of one object's region
-    # per thread; the RANSAC's CPU ops are single-threaded by design, see ransac_torch), beside
-    # the network passes of the device thread (docs/ARCHITECTURE.md, "One request").
+    # Searches run at once in threads (matching, RANSAC and verification of one region each),
+    # beside the network passes of the device thread (docs/ARCHITECTURE.md, "One request").
     solve_threads: int = Field(2, ge=1, le=64)
-    # A round's crops go through the scene network in this many consecutive passes, so that the
-    # searches of the first crops overlap the pass of the rest. 1 (one batch per round) on the
-    # 2-core development CPU: with 3, the pass and the searches take the same two cores and each
-    # slows the other as much as the overlap gains (docs/benchmarks.md, "Overlap"); with more
-    # cores than threads it pays.
+    # A round's crops go through the network in this many consecutive passes, so that the
+    # searches of the first overlap the pass of the rest: it pays only with cores to spare
+    # (docs/benchmarks.md, "Where a request's time goes").
     crop_passes: int = Field(1, ge=1, le=16)
-    # Detection crops are centred on the median of the box's points, which background and
-    # occluders inside the box pull off the object; training centred them on the object. With
-    # recentre, each crop's pose gives a second crop centred on the posed model, solved again,
-    # and the more confident pose wins (held-out, lmo@8's networks: 0.88 -> 0.90 ADD(S)-0.1d).
+    # A second crop of each box centred on its pose (the first is centred on the median of the
+    # box's points); the more confident pose wins.
     recentre: bool = False
-    # Skip the second crop when the pose's centre lies within this many diameters of the first
-    # crop's centre (the same crop again, but for the voxel sampling).
+    # Skip that second crop when the pose's centre is within this many diameters of the first one's.
     recentre_min_shift: float = Field(0.0, ge=0)
-    # When a crop's pose scores below the checkpoint's calibrated decision threshold (probably
-    # wrong: the crop may sit off the object), crops of the same box at other centres
-    # (`fcgf6d.crops.fallback_centres`) are searched too, each re-centred when `recentre` is on,
-    # and the most confident pose wins. Held-out, lmo@9: about one crop in seven falls back.
+    # A crop whose pose scores below the calibrated threshold is searched again at other centres
+    # of its box (`fcgf6d.crops.fallback_centres`); the most confident pose wins.
     fallback: bool = True
     fallback_ray_quantiles: list[Annotated[float, Field(ge=0, le=1)]] = [0.5]
     fallback_depth_bands: list[tuple[Annotated[float, Field(ge=0, le=1)], Annotated[float, Field(ge=0, le=1)]]] = [(0.5, 1.0)]
     icp_iterations: int = Field(30, ge=1)
     icp_distance_voxels: float = Field(2.0, gt=0)
-    # Requests without detections, on checkpoints trained on crops: each object is searched in
-    # crops around its geometric proposals (`fcgf6d.proposals`), best-ranked first; an object's
-    # later proposals go through the network only while its best pose so far scores below
-    # `proposal_stop_confidence`. False: the whole-scene sample, as before (docs/detection_free.md).
+    # Objects asked for without a box, on checkpoints trained on crops: searched in crops around
+    # their proposals (`fcgf6d.proposals`), best-ranked first, the next one only while the best
+    # pose so far scores below `proposal_stop_confidence`. False: the whole-scene sample.
     proposals: bool = True
     proposals_per_object: int = Field(3, ge=1, le=MAX_PROPOSALS)
-    # Colour cannot rank a grey-ish object's candidates (`fcgf6d.proposals.is_neutral`): it gets
-    # more (tune split, lmo@13: glue 0.60 -> 0.90 ADD(S)-0.1d at 6 instead of 3; lmo@14: 4 of them
-    # score as 6 do once later ranks need colour evidence, below).
-    proposals_per_neutral_object: int = Field(4, ge=1, le=MAX_PROPOSALS)
-    proposal_stop_confidence: float = Field(0.85, ge=0, le=1)
-    # An object asked for k > 1 instances gets k times its proposals (at most MAX_PROPOSALS; every one is
-    # searched when k > 1): each proposal is one candidate instance, and a grey-ish object's first
-    # ones land on other grey objects, so two instances need more than one instance's budget.
-    # False: the same proposals whatever k (as until lmo@18; lmo@19 sets it).
-    proposals_per_instance: bool = False
+    # Colour cannot rank a grey-ish object's candidates (`fcgf6d.proposals.is_neutral`): it gets more.
+    proposals_per_neutral_object: int = Field(5, ge=1, le=MAX_PROPOSALS)
+    proposal_stop_confidence: float = Field(0.95, ge=0, le=1)
+    # An object asked for k > 1 instances gets k times its proposals (at most MAX_PROPOSALS, every
+    # one searched): each proposal is one candidate instance.
+    proposals_per_instance: bool = True
     # A later-ranked proposal is searched only when its colour evidence (the sum of clipped
-    # log-ratios, `fcgf6d.proposals`) is at least this; the first-ranked one always. Objects not in
-    # view stop early: on the second tune split (seed 3001) -50 cut the crops per frame from 20.7
-    # to 16.9 at the same ADD(S)-0.1d (docs/detection_free.md).
+    # log-ratios, `fcgf6d.proposals`) reaches this; the first-ranked one always.
     proposal_min_score: float = -50.0
-    # A proposal's centre is a guess (a quarter diameter behind the seen surface), while training
-    # centred its crops on the object: with this, a proposal whose pose is still below
-    # `proposal_stop_confidence` gets one more crop centred on the posed model (in "proposal_crops").
+    # A proposal whose pose is still below `proposal_stop_confidence` gets one more crop centred
+    # on the posed model (counted in "proposal_crops").
     proposal_recentre: bool = False
-    # Scene exclusion among the objects searched without boxes (`fcgf6d.exclusion`): two objects'
-    # chosen poses may not claim more than this share of the smaller one's depth-agreeing surface
-    # when one of them reaches `proposal_exclusion_confidence` (ranking confidence); the loser
-    # takes its next candidate and a pose excluded does not stop its object's search. None: off
-    # (every object on its own, as until lmo@17).
-    proposal_exclusion_share: float | None = Field(None, gt=0, le=1)
+    # Scene exclusion among the objects searched without boxes (`fcgf6d.exclusion`): two chosen
+    # poses may not claim more than this share of the smaller one's depth-agreeing surface when
+    # one reaches `proposal_exclusion_confidence` (ranking confidence). None: off.
+    proposal_exclusion_share: float | None = Field(0.2, gt=0, le=1)
     proposal_exclusion_confidence: float = Field(0.7, ge=0, le=1)
     proposal: ProposalConfig = ProposalConfig()
     seed: int = 0
@@ -125,6 +97,24 @@ class EstimatorConfig(BaseModel):
         if bad:
             raise ValueError(f"fallback_depth_bands must be (lo, hi) quantiles with lo < hi, got {bad}")
         return self
+
+
+def changed_settings(settings: dict[str, Any]) -> dict[str, Any]:
+    """The fields of `settings` (validated) that differ from `EstimatorConfig`'s defaults, nested
+    sections field by field: what a manifest records for its model."""
+
+    def delta(given: dict[str, Any], default: dict[str, Any]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in given.items():
+            if isinstance(value, dict) and isinstance(default.get(key), dict):
+                if inner := delta(value, default[key]):
+                    out[key] = inner
+            elif value != default.get(key):
+                out[key] = value
+        return out
+
+    given = EstimatorConfig.model_validate(settings).model_dump(mode="json", exclude_unset=True)
+    return delta(given, EstimatorConfig().model_dump(mode="json"))
 
 
 def merge_settings(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:

@@ -14,10 +14,11 @@ ready overlaps the pass of the others. Two implementations:
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar
@@ -204,7 +205,7 @@ class DeviceQueue:
 
 class SearchThreads:
     """An estimator's passes (at first `InlinePasses`) and its pool of `threads` search threads
-    (started at the first `map` of more than one item; one thread: the caller's)."""
+    (started at the first `map` that uses them; one thread: always the caller's)."""
 
     def __init__(self, threads: int) -> None:
         self.count = threads
@@ -212,6 +213,7 @@ class SearchThreads:
         self._initializer: Callable[[], None] | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
+        self._solving = 0  # requests being solved (`solving`)
 
     def use(self, passes: FeaturePasses, initializer: Callable[[], None] | None = None) -> None:
         """Send the passes to `passes` from now on (the engine's device thread) and start the
@@ -222,10 +224,24 @@ class SearchThreads:
         if pool is not None:
             pool.shutdown(wait=False)
 
+    @contextlib.contextmanager
+    def solving(self) -> Iterator[None]:
+        """Count one request's solve while it runs (`map` looks at how many there are)."""
+        with self._lock:
+            self._solving += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._solving -= 1
+
     def map(self, fn: Callable[[Any], T], items: Sequence[Any]) -> list[T]:
-        """`fn` of each item in the search threads, results in order; the first error is raised
-        once every call has ended (none is left running behind the caller's back)."""
-        if self.count <= 1 or len(items) <= 1:
+        """`fn` of each item, results in order: in the search threads while one request is being
+        solved, else in the caller's thread. Alone, a request's searches take both cores; beside
+        another request, each keeps to its own solve thread, as more busy threads than cores only
+        add GIL contention (docs/benchmarks.md, "Where a request's time goes"). The first error is
+        raised once every call has ended (none is left running behind the caller's back)."""
+        if self.count <= 1 or len(items) <= 1 or self._solving > 1:
             return [fn(item) for item in items]
         with self._lock:
             if self._pool is None:

@@ -54,7 +54,7 @@ class ProposalConfig(BaseModel):
     centre_spacing_mm: float = Field(35.0, gt=0, description="candidate centres per cluster, this far apart")
     chroma_bins: int = Field(32, ge=4, le=64)
     llr_clip: float = Field(3.0, gt=0, description="|log-ratio| of one point's colour is clipped to this")
-    box_radius: float = Field(0.6, gt=0, le=2, description="a proposal's pixel box: its sphere of this many diameters")
+    box_radius: float = Field(0.4, gt=0, le=2, description="a proposal's pixel box: its sphere of this many diameters")
     seed: int = 0
 
 

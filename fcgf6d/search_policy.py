@@ -116,7 +116,8 @@ class SearchPolicy:
         # The caller's floor is on the reported score; a separate ranking searches without one.
         search_floor = min_confidence if self.reported is None else 0.0
         request = SearchRequest(scene, max_instances, search_floor, {}, StageTimes(SOLVE_STAGES), should_stop)
-        regions = self._search(request, scene_feats, objects, refine)
+        with self.threads.solving():
+            regions = self._search(request, scene_feats, objects, refine)
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry, _ in objects:
@@ -158,7 +159,9 @@ class SearchPolicy:
         """Every object's searched regions ({id: regions}: its boxes in order, or its proposals
         by rank) and the stage timings; `solve` chooses among them (kept for the proposal bench)."""
         request = SearchRequest(scene, max_instances, min_confidence, {}, StageTimes(SOLVE_STAGES), None)
-        return self._search(request, scene_feats, objects, refine), request.timings.as_dict()
+        with self.threads.solving():
+            regions = self._search(request, scene_feats, objects, refine)
+        return regions, request.timings.as_dict()
 
     def _search(
         self,

@@ -326,3 +326,13 @@ def test_the_device_thread_and_the_search_pool_change_no_answer(bundle, fresh_fr
             checked += len(one)
     queue.close()
     assert checked >= 8
+
+
+def test_the_estimator_defaults_are_productions() -> None:
+    """One place per default: production's manifest sets nothing that `EstimatorConfig` does not
+    already default to, and publishing records only what differs from the defaults."""
+    from fcgf6d.estimator_config import changed_settings
+
+    manifest = ModelStore(default_root()).verify(REF)
+    assert changed_settings(manifest.get("estimator") or {}) == {}
+    assert changed_settings({"hypotheses": 8, "proposal": {"box_radius": 0.4, "chroma_bins": 24}}) == {"proposal": {"chroma_bins": 24}}

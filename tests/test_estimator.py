@@ -521,7 +521,7 @@ def test_proposals_per_instance_gives_an_object_asked_for_more_instances_more_pr
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     asked = sorted({i.obj_id for i in frame.instances})
     settings = dict(proposals_per_object=2, proposals_per_neutral_object=2)
-    plain = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(**settings))
+    plain = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(**settings, proposals_per_instance=False))
     scaled = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(**settings, proposals_per_instance=True))
     one = scaled.prepare(rgbd, [], objects=asked)
     unscaled = plain.prepare(rgbd, [], objects=asked, instances=3)

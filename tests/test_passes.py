@@ -104,3 +104,18 @@ def test_the_device_thread_sets_its_own_torch_threads_and_an_empty_submission_ne
     queue.close()
     inline = InlinePasses().submit(network, [cloud(2, 9)]).result(0)
     assert [int(f[0, 0]) for f in inline.features] == [9] and inline.batch_size == 1
+
+
+def test_the_package_face_names_the_public_api_and_loads_it_lazily() -> None:
+    import subprocess
+    import sys
+
+    import fcgf6d
+
+    for name in fcgf6d.__all__:
+        assert getattr(fcgf6d, name).__name__ == name
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        fcgf6d.nothing  # noqa: B018
+    # Importing the package (or a light module) does not load torch.
+    code = "import sys, fcgf6d, fcgf6d.geometry; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"

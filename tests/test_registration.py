@@ -563,5 +563,5 @@ def test_compatible_sampling_recovers_pose_uniform_misses(ape_points, pose) -> N
         assert guided.inlier_count >= 55
     # The same budget drawn uniformly holds ~0.08 all-correct triples: it finds some pose that
     # is not the right one.
-    uniform = register(src, dst, pairs, RegistrationConfig(max_iterations=3000, inlier_distance_mm=4.0, seed=0))
+    uniform = register(src, dst, pairs, RegistrationConfig(max_iterations=3000, inlier_distance_mm=4.0, seed=0, sampling="uniform"))
     assert not (uniform.ok and _rotation_deg(uniform.R, R) < 1.0)

@@ -42,8 +42,7 @@ from fcgf6d.bundle import (
     load_bundle,
     manifest_preprocess,
 )
-from fcgf6d.estimator import EstimatorConfig
-from fcgf6d.estimator_config import parse_estimator_settings
+from fcgf6d.estimator_config import changed_settings, parse_estimator_settings
 from fcgf6d.features import compute_features
 from fcgf6d.geometry import sample_indices, voxelize
 from fcgf6d.nets import UNetConfig
@@ -200,9 +199,9 @@ def publish_networks(
         "command": command or " ".join(shlex.quote(a) for a in sys.argv),
         "code_revision": code_revision(),
         "metrics": {},
-        # Run-time estimator settings tuned for this checkpoint (validated now, applied by the
-        # service unless its own settings override them).
-        "estimator": EstimatorConfig.model_validate(estimator or {}).model_dump(exclude_unset=True),
+        # Run-time estimator settings tuned for this checkpoint: only those that differ from
+        # EstimatorConfig's defaults (validated now, applied unless the service overrides them).
+        "estimator": changed_settings(estimator or {}),
         **(extra or {}),
     }
     if confidence is not None:

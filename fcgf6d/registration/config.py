@@ -29,21 +29,23 @@ class RegistrationConfig(BaseModel):
 
     backend: Literal["open3d", "torch"] = "torch"
     inlier_distance_mm: float = Field(4.0, gt=0, description="2 voxels of 2 mm by default")
-    max_iterations: int = Field(10_000, ge=1, description="hypotheses sampled at most")
+    # The defaults of the knobs the estimator shares are production's (EstimatorConfig reads them
+    # from here): most searches stop earlier (RANSAC's adaptive bound), see EstimatorConfig.
+    max_iterations: int = Field(1_500, ge=1, description="hypotheses sampled at most")
     confidence: float = Field(0.999, gt=0, lt=1)
     edge_length_ratio: float = Field(0.95, ge=0, lt=1)
     seed: int = 0
     refit_iterations: int = Field(5, ge=0, description="least-squares refit rounds on the inliers at most")
     min_inliers: int = Field(6, ge=3, description="fewer inliers than this: ok=False")
     hypotheses: int = Field(
-        1,
+        8,
         ge=1,
         le=64,
         description="distinct refit poses `register_hypotheses` returns for verification (torch backend; Open3D gives its one)",
     )
     # Torch backend only.
     sampling: Literal["uniform", "compatible"] = Field(
-        "uniform",
+        "compatible",
         description="how triples are drawn: uniformly (the paper, Open3D), or each point among the "
         "correspondences whose distances to the others agree between source and destination "
         "(fcgf6d.registration.sampling; for inlier ratios of a few per cent)",
