@@ -158,7 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--hypotheses", type=int, default=None, help="verified RANSAC poses (default: the checkpoint's)")
     parser.add_argument("--solve-threads", type=int, default=None, help="searches run at once (default: the estimator's)")
     parser.add_argument("--crop-passes", type=int, default=None, help="passes a round's crops are split into (default: the estimator's)")
-    parser.add_argument("--prior", choices=["none", "gt", "both"], default="none", help="gt: send the ground-truth boxes; both: one after the other")
+    parser.add_argument(
+        "--prior", choices=["none", "gt", "both"], default="none", help="gt: send the ground-truth boxes; both: one after the other"
+    )
     parser.add_argument(
         "--url",
         action="append",
@@ -202,7 +204,12 @@ def main(argv: list[str] | None = None) -> int:
                 store.resolve(ref)
             except ModelStoreError as exc:
                 parser.error(f"{exc}; pass --model-store / --model, or --random-weights ARCH to bench random weights")
-        overrides = {"ransac_iterations": args.ransac_iterations, "hypotheses": args.hypotheses, "solve_threads": args.solve_threads, "crop_passes": args.crop_passes}
+        overrides = {
+            "ransac_iterations": args.ransac_iterations,
+            "hypotheses": args.hypotheses,
+            "solve_threads": args.solve_threads,
+            "crop_passes": args.crop_passes,
+        }
         cfg = EstimatorConfig.model_validate({**settings, **{k: v for k, v in overrides.items() if v is not None}})
         frames = render_frames(args.models_dir, args.frames, seed=11, size=(width, height), scene_objects=args.scene_objects)
         rows, records = [], []
@@ -271,7 +278,9 @@ def _main_http(args: argparse.Namespace, priors: list[str], size: tuple[int, int
     rows, measured = http_rows(args.url, frames, priors, n_objects, args.repeats, args.clients)
     for label, url in zip("ABCDEFGH", args.url):
         print(f"server {label}: {url}")
-    print(f"{args.frames} frames {args.size} with {scene_objects} objects, {args.repeats} rounds (interleaved), wall and stage medians in ms")
+    print(
+        f"{args.frames} frames {args.size} with {scene_objects} objects, {args.repeats} rounds (interleaved), wall and stage medians in ms"
+    )
     print(format_table(rows, floatfmt=".2f"))
     if args.json:
         write_records(args.json, [record("latency_http", params, metric, value) for params, metric, value in measured])

@@ -47,7 +47,26 @@ _EXPORTS: dict[str, str] = {
     "register": "fcgf6d.registration",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "Cancelled",
+    "ConfidenceModel",
+    "DeviceQueue",
+    "Detection",
+    "EstimateResult",
+    "EstimatorConfig",
+    "Frame",
+    "InlinePasses",
+    "ModelBundle",
+    "ObjectEntry",
+    "PoseEstimator",
+    "PoseResult",
+    "PreprocessConfig",
+    "RegistrationConfig",
+    "add",
+    "add_or_adds",
+    "adds",
+    "register",
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -256,7 +256,8 @@ class SearchThreads:
 
 def split_passes(items: list[int], sizes: list[int], parts: int) -> list[list[int]]:
     """`items` in order, in at most `parts` consecutive groups of about equal total `sizes`."""
-    total, groups, acc = sum(sizes), [], 0.0
+    total, acc = sum(sizes), 0.0
+    groups: list[list[int]] = []
     for item, size in zip(items, sizes):
         if not groups or (acc >= total * len(groups) / parts and len(groups) < parts):
             groups.append([])

@@ -179,7 +179,7 @@ class SearchPolicy:
             wanted = boxes if proposals is None else [p.bbox for p in proposals[:1]]
             firsts.append((entry, boxes, proposals, crops_of(scene, entry.id, wanted)))
         features = self._first_features(request, scene_feats, firsts)
-        found = self.threads.map(lambda first: self._first_regions(request, *first, features), firsts)
+        found = self.threads.map(lambda f: self._first_regions(request, f[0], f[1], f[2], f[3], features), firsts)
         plans: list[Plan] = []
         for (entry, _, proposals, _), regions in zip(firsts, found):
             request.regions[entry.id] = regions

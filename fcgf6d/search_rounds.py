@@ -161,12 +161,12 @@ def search_fresh_crops(policy: SearchPolicy, request: SearchRequest, asks: list[
         det = Detection(ask.entry.id, ask.bbox)
         crops.append(cut_crop(*request.scene.crop_source, None, det, policy.bundle, rng, centre=ask.centre_mm))
         request.timings.add(ask.stage, (time.perf_counter() - start) * 1e3)
-    cut = [k for k, c in enumerate(crops) if c is not None and c.in_box.any()]
+    cut = {k: c for k, c in enumerate(crops) if c is not None and c.in_box.any()}
     ready: dict[int, tuple[Future[PassResult], int, float]] = {}
-    for group in split_passes(cut, [len(crops[k].coords) for k in cut], policy.cfg.crop_passes):
-        future = policy.submit(request, [crops[k] for k in group])
-        voxels = sum(len(crops[k].coords) for k in group)
-        ready.update({k: (future, n, len(crops[k].coords) / voxels) for n, k in enumerate(group)})
+    for group in split_passes(list(cut), [len(c.coords) for c in cut.values()], policy.cfg.crop_passes):
+        future = policy.submit(request, [cut[k] for k in group])
+        voxels = sum(len(cut[k].coords) for k in group)
+        ready.update({k: (future, n, len(cut[k].coords) / voxels) for n, k in enumerate(group)})
 
     def search_one(k: int) -> PoseResult | None:
         if k not in ready:
@@ -176,7 +176,7 @@ def search_fresh_crops(policy: SearchPolicy, request: SearchRequest, asks: list[
         entry = asks[k].entry
         request.timings.add(asks[k].stage, done.network_ms * share)  # the pass, shared by voxel count
         request.stop_if_asked(f"before a crop of object {entry.id}")
-        region_mm, region_feats, _ = in_box_region(crops[k], done.features[n])  # type: ignore[arg-type]
+        region_mm, region_feats, _ = in_box_region(cut[k], done.features[n])
         best = request.searches[entry.id].best(request.scene, region_mm, region_feats, np.arange(len(region_mm)))
         return None if best is None else pose_result(entry, 0, best)
 

@@ -9,6 +9,7 @@ import asyncio
 import logging
 import math
 import threading
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Request
@@ -29,7 +30,7 @@ __all__ = ["estimate_response", "router"]
 
 log = logging.getLogger("service.app")
 
-ERRORS = {status: {"model": ErrorResponse} for status in (400, 408, 413, 415, 422, 503)}
+ERRORS: dict[int | str, dict[str, Any]] = {status: {"model": ErrorResponse} for status in (400, 408, 413, 415, 422, 503)}
 ESTIMATE_BODY = {
     "requestBody": {
         "required": True,
@@ -72,7 +73,7 @@ async def estimate(request: Request) -> EstimateResponse:
     state = service_state(request)
     engine, settings = state.engine, state.settings
     content_type = request.headers.get("content-type")
-    if not is_multipart(content_type):
+    if content_type is None or not is_multipart(content_type):
         raise ApiError(
             415,
             "unsupported_media_type",

@@ -6,6 +6,7 @@ Each reads the app's state (`service.app.create_app` sets it) through `ServiceSt
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
@@ -34,8 +35,8 @@ from service.settings import Settings
 
 __all__ = ["ServiceState", "model_ref", "router", "service_state"]
 
-ADMIN_ERRORS = {status: {"model": ErrorResponse} for status in (401, 403, 415)}
-NOT_READY = {503: {"model": ErrorResponse}}
+ADMIN_ERRORS: dict[int | str, dict[str, Any]] = {status: {"model": ErrorResponse} for status in (401, 403, 415)}
+NOT_READY: dict[int | str, dict[str, Any]] = {503: {"model": ErrorResponse}}
 
 
 @dataclass(frozen=True)

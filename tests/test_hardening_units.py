@@ -184,6 +184,7 @@ def test_compute_threads_run_below_the_event_loop():
     base = own_nice()
     if base >= 19:
         pytest.skip("this process already runs at the lowest priority")
+
     def network_nice(clouds) -> list[torch.Tensor]:  # stands in for a pass: runs where passes run
         return [torch.tensor([own_nice()])]
 

@@ -119,3 +119,9 @@ def test_the_package_face_names_the_public_api_and_loads_it_lazily() -> None:
     # Importing the package (or a light module) does not load torch.
     code = "import sys, fcgf6d, fcgf6d.geometry; print('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
+
+
+def test_the_package_face_lists_every_lazy_name() -> None:
+    import fcgf6d
+
+    assert sorted(fcgf6d.__all__) == sorted(fcgf6d._EXPORTS)

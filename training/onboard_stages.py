@@ -117,9 +117,7 @@ def _synth_config(job: Job, free_rotation_prob: float | None = None) -> dict[str
     return data
 
 
-def _render(
-    job: Job, out: Path, scenes: int, frames: int, seed: int, free_rotation_prob: float | None = None
-) -> dict[str, Any]:
+def _render(job: Job, out: Path, scenes: int, frames: int, seed: int, free_rotation_prob: float | None = None) -> dict[str, Any]:
     """Render one split; ``free_rotation_prob`` None keeps the renderer's default (the upright held-out split)."""
     from training.synth.config import SynthConfig
     from training.synth.writer import render_split
