@@ -25,7 +25,9 @@ from typing import Any, Protocol, TypeVar
 
 import torch
 
-__all__ = ["DeviceQueue", "FeaturePasses", "InlinePasses", "NetworkFn", "PassResult", "SearchThreads", "split_passes"]
+from fcgf6d.estimator_config import EstimatorConfig
+
+__all__ = ["DeviceQueue", "FeaturePasses", "InlinePasses", "NetworkFn", "PassResult", "PassSlot", "SearchThreads", "split_passes"]
 
 T = TypeVar("T")
 
@@ -44,6 +46,19 @@ class PassResult:
     network_ms: float
     wait_ms: float
     batch_size: int
+
+
+@dataclass(frozen=True)
+class PassSlot:
+    """Where one cloud's features will be: its pass, its place in it, its share of the pass's voxels."""
+
+    future: Future[PassResult]
+    index: int
+    share: float
+
+    def features(self) -> torch.Tensor:
+        """The cloud's features, waiting for its pass."""
+        return self.future.result().features[self.index]
 
 
 class FeaturePasses(Protocol):
@@ -96,7 +111,7 @@ class DeviceQueue:
 
     def __init__(
         self,
-        max_points: int = 120_000,
+        max_points: int = EstimatorConfig.model_fields["network_pass_points"].default,
         max_batch: int = 4,
         batch_wait_ms: float = 0.0,
         torch_threads: int | None = 1,

@@ -54,7 +54,7 @@ from fcgf6d.frames import (
     points_in_boxes,
 )
 from fcgf6d.instances import accepts, choose_instances, rescored
-from fcgf6d.passes import NetworkFn, PassResult, SearchThreads, split_passes
+from fcgf6d.passes import NetworkFn, PassResult, PassSlot, SearchThreads, split_passes
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search import ObjectSearch, pose_result
 from fcgf6d.search_rounds import Box, Plan, Region, SearchRequest, box_plan, poses_of, proposal_plan, run_plans
@@ -99,6 +99,17 @@ class SearchPolicy:
 
     def submit(self, request: SearchRequest, clouds: Sequence[Any]) -> Future[PassResult]:
         return self.threads.passes.submit(self.network, clouds, owner=request)
+
+    def submit_in_passes(self, request: SearchRequest, clouds: Sequence[Any]) -> list[PassSlot]:
+        """`clouds` submitted in `crop_passes` consecutive passes of about equal size: each
+        cloud's slot (its pass, its place in it, its share of the pass's voxels), in order."""
+        slots: list[PassSlot] = []
+        sizes = [len(c.coords) for c in clouds]
+        for group in split_passes(list(range(len(clouds))), sizes, self.cfg.crop_passes):
+            future = self.submit(request, [clouds[i] for i in group])
+            voxels = sum(sizes[i] for i in group)
+            slots += [PassSlot(future, n, sizes[i] / voxels) for n, i in enumerate(group)]
+        return slots
 
     def solve(
         self,
@@ -223,21 +234,18 @@ class SearchPolicy:
         if scene_feats is not None:
             return lambda i: scene_feats.whole if i is None else scene_feats.crops[i]
         scene = request.scene
-        ready: dict[int | None, tuple[Future[PassResult], int]] = {}
+        ready: dict[int | None, PassSlot] = {}
         if scene.has_whole and any(not indices and proposals is None for _, _, proposals, indices in firsts):
-            ready[None] = (self.submit(request, [scene]), 0)
+            ready[None] = PassSlot(self.submit(request, [scene]), 0, 1.0)
         wanted = [i for *_, indices in firsts for i in indices]
-        for group in split_passes(wanted, [len(scene.crops[i].coords) for i in wanted], self.cfg.crop_passes):
-            future = self.submit(request, [scene.crops[i] for i in group])
-            ready.update({i: (future, k) for k, i in enumerate(group)})
-        request.first_passes.extend(dict.fromkeys(f for f, _ in ready.values()))
+        ready.update(zip(wanted, self.submit_in_passes(request, [scene.crops[i] for i in wanted])))
+        request.first_passes.extend(dict.fromkeys(slot.future for slot in ready.values()))
         dim = next(iter(self.bundle.objects.values())).features.shape[1]
 
         def features(i: int | None) -> torch.Tensor:
             if i not in ready:  # an empty whole-scene sample
                 return torch.zeros((0, dim), device=self.bundle.device)
-            future, k = ready[i]
-            return future.result().features[k]
+            return ready[i].features()
 
         return features
 

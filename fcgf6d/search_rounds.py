@@ -18,7 +18,7 @@ import numpy as np
 from fcgf6d.bundle import ObjectEntry
 from fcgf6d.crops import cut_crop, fallback_centres, in_box_region
 from fcgf6d.frames import Cancelled, Detection, PoseResult, PreparedScene, SceneCrop, StageTimes
-from fcgf6d.passes import PassResult, split_passes
+from fcgf6d.passes import PassResult
 from fcgf6d.proposals import proposal_box
 from fcgf6d.search import ObjectSearch, more_confident, pose_result
 
@@ -162,21 +162,17 @@ def search_fresh_crops(policy: SearchPolicy, request: SearchRequest, asks: list[
         crops.append(cut_crop(*request.scene.crop_source, None, det, policy.bundle, rng, centre=ask.centre_mm))
         request.timings.add(ask.stage, (time.perf_counter() - start) * 1e3)
     cut = {k: c for k, c in enumerate(crops) if c is not None and c.in_box.any()}
-    ready: dict[int, tuple[Future[PassResult], int, float]] = {}
-    for group in split_passes(list(cut), [len(c.coords) for c in cut.values()], policy.cfg.crop_passes):
-        future = policy.submit(request, [cut[k] for k in group])
-        voxels = sum(len(cut[k].coords) for k in group)
-        ready.update({k: (future, n, len(cut[k].coords) / voxels) for n, k in enumerate(group)})
+    ready = dict(zip(cut, policy.submit_in_passes(request, list(cut.values()))))
 
     def search_one(k: int) -> PoseResult | None:
         if k not in ready:
             return None
-        future, n, share = ready[k]
-        done = future.result()
+        slot = ready[k]
+        feats = slot.features()
         entry = asks[k].entry
-        request.timings.add(asks[k].stage, done.network_ms * share)  # the pass, shared by voxel count
+        request.timings.add(asks[k].stage, slot.future.result().network_ms * slot.share)  # the pass, shared by voxel count
         request.stop_if_asked(f"before a crop of object {entry.id}")
-        region_mm, region_feats, _ = in_box_region(cut[k], done.features[n])
+        region_mm, region_feats, _ = in_box_region(cut[k], feats)
         best = request.searches[entry.id].best(request.scene, region_mm, region_feats, np.arange(len(region_mm)))
         return None if best is None else pose_result(entry, 0, best)
 

@@ -285,7 +285,7 @@ class Engine:
             should_stop=cancel.is_set,
         )
         timings = {"preprocess": scene.timings_ms.get("preprocess", 0.0), "network": 0.0, **timings}
-        return EstimateOutcome(model, sorted(poses, key=lambda p: (p.object_id, p.instance)), sorted(not_found), timings)
+        return EstimateOutcome(model, poses, not_found, timings)  # solve sorts both
 
     def _on_pass(self, requests: int, pass_ms: float, waiting: int) -> None:
         """After each network pass (in the device thread): its batch size and the queue left."""
