@@ -168,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         help="bench a running server through HTTP instead (bench/latency_http.py); twice: two servers, interleaved",
     )
     parser.add_argument("--clients", type=int, default=1, help="with --url: also the throughput of this many clients at once")
+    parser.add_argument("--throughput-seconds", type=float, default=20.0, help="with --clients: how long each throughput level runs")
     parser.add_argument(
         "--whole-scene",
         choices=["auto", "always"],
@@ -275,7 +276,7 @@ def _main_http(args: argparse.Namespace, priors: list[str], size: tuple[int, int
     n_objects = max(int(v) for v in args.objects.split(","))
     scene_objects = args.scene_objects if args.scene_objects is not None else n_objects
     frames = render_frames(args.models_dir, args.frames, seed=11, size=size, scene_objects=scene_objects)
-    rows, measured = http_rows(args.url, frames, priors, n_objects, args.repeats, args.clients)
+    rows, measured = http_rows(args.url, frames, priors, n_objects, args.repeats, args.clients, args.throughput_seconds)
     for label, url in zip("ABCDEFGH", args.url):
         print(f"server {label}: {url}")
     print(
@@ -283,7 +284,7 @@ def _main_http(args: argparse.Namespace, priors: list[str], size: tuple[int, int
     )
     print(format_table(rows, floatfmt=".2f"))
     if args.json:
-        write_records(args.json, [record("latency_http", params, metric, value) for params, metric, value in measured])
+        write_records(args.json, [record("latency", {"mode": "http", **params}, metric, value) for params, metric, value in measured])
     return 0
 
 

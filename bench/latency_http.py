@@ -12,18 +12,18 @@ run in the same minutes on the same machine and drift of the machine hits both a
 Per server and prior (no boxes / boxes) the table gives the median and max wall time of one request
 from the client's side (encoding excluded: the bytes are built once), the server's own stage
 medians (`timings_ms` of the answers) and, with `--clients 2`, the throughput of that many clients
-sending at once against one client alone.
+sending at once against one client alone (`bench/load.py`'s clients, `--throughput-seconds` each).
 """
 
 from __future__ import annotations
 
 import statistics
-import threading
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import httpx
+from load import run_level
 
 from fcgf6d.estimator import Detection
 from service.client import encode_request
@@ -55,28 +55,13 @@ def post(client: httpx.Client, parts: Parts) -> tuple[float, dict[str, float]]:
     return wall, {k: float(v) for k, v in response.json().get("timings_ms", {}).items()}
 
 
-def _throughput(url: str, parts: Sequence[Parts], clients: int, requests_per_client: int, timeout_s: float) -> float:
-    """Requests per second of `clients` threads each sending `requests_per_client` requests."""
-    errors: list[BaseException] = []
-
-    def run(offset: int) -> None:
-        with httpx.Client(base_url=url, timeout=timeout_s) as client:
-            for i in range(requests_per_client):
-                try:
-                    post(client, parts[(offset + i) % len(parts)])
-                except BaseException as exc:  # reported after the others finish
-                    errors.append(exc)
-                    return
-
-    threads = [threading.Thread(target=run, args=(c,)) for c in range(clients)]
-    start = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    if errors:
-        raise RuntimeError(f"throughput run against {url} failed: {errors[0]}")
-    return clients * requests_per_client / (time.perf_counter() - start)
+def _throughput(url: str, parts: Sequence[Parts], clients: int, seconds: float) -> float:
+    """Requests per second of `clients` clients cycling through `parts` for `seconds`
+    (`bench/load.py`'s clients); raises when any answer is not a 200."""
+    level = run_level(url, parts, clients, seconds)
+    if level["errors"]:
+        raise RuntimeError(f"throughput run against {url} with {clients} clients: answers {level['statuses']}")
+    return float(level["rps"])
 
 
 def http_rows(
@@ -86,12 +71,14 @@ def http_rows(
     objects: int,
     repeats: int,
     clients: int,
+    throughput_s: float = 20.0,
     timeout_s: float = 120.0,
 ) -> tuple[list[dict[str, Any]], list[tuple[dict[str, Any], str, float]]]:
     """The table rows and (params, metric, value) measurements of the servers at `urls`.
 
     One warm-up request per server and frame, then `repeats` rounds; in each round every frame
-    goes to every server in turn (interleaved)."""
+    goes to every server in turn (interleaved). With `clients` > 1, each server's throughput with
+    one client and with `clients`, `throughput_s` seconds each."""
     rows: list[dict[str, Any]] = []
     measured: list[tuple[dict[str, Any], str, float]] = []
     sessions = {url: httpx.Client(base_url=url, timeout=timeout_s) for url in urls}
@@ -118,8 +105,8 @@ def http_rows(
                     if values:
                         row[f"{stage}_ms"] = statistics.median(values)
                 if clients > 1:
-                    one = _throughput(url, parts, 1, clients * max(1, repeats), timeout_s)
-                    many = _throughput(url, parts, clients, max(1, repeats), timeout_s)
+                    one = _throughput(url, parts, 1, throughput_s)
+                    many = _throughput(url, parts, clients, throughput_s)
                     row["rps_1"], row[f"rps_{clients}"], row["speedup"] = one, many, many / one
                     measured += [(params, "rps_1_client", one), (params, f"rps_{clients}_clients", many)]
                 measured += [(params, k, float(v)) for k, v in row.items() if k.endswith("_ms") or k.startswith("wall_")]

@@ -23,6 +23,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from urllib.parse import urlparse
@@ -91,22 +92,27 @@ class RssSampler(threading.Thread):
 
 
 def _clients(
-    url: str, parts: dict, clients: int, deadline: float, honour_retry_after: bool
+    url: str, parts: dict | Sequence[dict], clients: int, deadline: float, honour_retry_after: bool
 ) -> tuple[list[float], list[float], dict[str, int]]:
     """`clients` threads posting until `deadline` (time.monotonic, system-wide): the latencies (s)
-    of 200s and of 503s, and a count per status."""
+    of 200s and of 503s, and a count per status. Several `parts`: each client cycles through
+    them, client i starting at the i-th."""
+    bodies = [parts] if isinstance(parts, dict) else list(parts)
     latencies: list[float] = []
     rejected: list[float] = []  # latencies of 503 answers: shedding load must be fast
     statuses: dict[str, int] = {}
     lock = threading.Lock()
 
-    def client() -> None:
+    def client(offset: int) -> None:
         with httpx.Client(base_url=url, timeout=120) as http:
+            sent = 0
             while time.monotonic() < deadline:
                 start = time.perf_counter()
                 retry_after = 0.0
+                body = bodies[(offset + sent) % len(bodies)]
+                sent += 1
                 try:
-                    response = http.post("/estimate", files=parts)
+                    response = http.post("/estimate", files=body)
                     status = str(response.status_code)
                     retry_after = float(response.headers.get("retry-after", 0)) if status == "503" else 0.0
                 except httpx.TransportError as exc:
@@ -122,7 +128,7 @@ def _clients(
                 if delay is not None:  # as PoseClient(retries=..) waits
                     time.sleep(max(0.0, min(delay, deadline - time.monotonic())))
 
-    threads = [threading.Thread(target=client) for _ in range(clients)]
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
     for t in threads:
         t.start()
     for t in threads:
@@ -130,7 +136,9 @@ def _clients(
     return latencies, rejected, statuses
 
 
-def run_level(url: str, parts: dict, clients: int, seconds: float, honour_retry_after: bool = False, processes: int = 1) -> dict:
+def run_level(
+    url: str, parts: dict | Sequence[dict], clients: int, seconds: float, honour_retry_after: bool = False, processes: int = 1
+) -> dict:
     """`clients` clients posting for `seconds`; latencies of 200s and 503s and a count per status.
     With `honour_retry_after` a client waits the Retry-After of a 503 (capped by the level's end)
     before its next request, as `PoseClient(retries=..)` does. With `processes` > 1 the clients
