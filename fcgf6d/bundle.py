@@ -102,6 +102,21 @@ class ModelBundle:
     objects: dict[int, ObjectEntry]
     device: torch.device
     manifest: dict[str, Any]
+    # look_alike_turns per object id, made on first use (0.1-0.3 s an object: not at load).
+    _look_alikes: dict[int, np.ndarray] = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def look_alikes(self, object_id: int) -> np.ndarray:
+        """(K, 4, 4) `fcgf6d.look_alikes.look_alike_turns` of an object (none for one declared
+        symmetric: its metric already takes its symmetries as equal), computed once."""
+        turns = self._look_alikes.get(object_id)
+        if turns is None:
+            from fcgf6d.look_alikes import look_alike_turns
+
+            entry = self.objects[object_id]
+            points = entry.points_mm.cpu().numpy()
+            turns = np.zeros((0, 4, 4)) if entry.symmetric else look_alike_turns(points, entry.diameter_mm)
+            self._look_alikes[object_id] = turns  # two threads racing compute the same array
+        return turns
 
     def object_by_ref(self, ref: int | str) -> ObjectEntry:
         """Look an object up by id or name; KeyError with the known ids otherwise."""

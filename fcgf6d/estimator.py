@@ -287,6 +287,7 @@ class PoseEstimator:
             ("recentre", self.cfg.recentre and can_cut),
             ("fallback", self.cfg.fallback and can_cut),
             ("proposal_crops", unboxed),
+            ("look_alikes", timings["look_alikes"] > 0),  # only objects with look-alikes are checked
         ):
             if not runs:
                 timings.pop(stage)

@@ -89,6 +89,13 @@ class EstimatorConfig(BaseModel):
     proposal_exclusion_share: float | None = Field(0.2, gt=0, le=1)
     proposal_exclusion_confidence: float = Field(0.7, ge=0, le=1)
     proposal: ProposalConfig = ProposalConfig()
+    # Choose an object's instances among its regions' poses, settle its proposal search and
+    # exclude overlapping box-free poses by the reported (calibrated) confidence, not by the
+    # ranking one each region's search runs on (where a checkpoint has both).
+    choose_by_reported: bool = True
+    # A reported pose is replaced by a turned look-alike (`fcgf6d.look_alikes`) whose colours
+    # correlate with the image by at least this much more; None: poses are reported as found.
+    look_alike_margin: float | None = Field(0.1, gt=0, le=2)
     seed: int = 0
 
     @model_validator(mode="after")

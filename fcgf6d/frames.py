@@ -28,7 +28,7 @@ __all__ = [
 # The stages an estimate is timed in (ms), in the order they run; the one list the estimator, the
 # service's metrics and response schema, and the benchmarks use. `solve` times SOLVE_STAGES;
 # proposals, proposal_crops, refine, recentre and fallback appear only where they run.
-SOLVE_STAGES = ("proposal_crops", "registration", "refine", "recentre", "fallback")
+SOLVE_STAGES = ("proposal_crops", "registration", "refine", "look_alikes", "recentre", "fallback")
 ESTIMATE_STAGES = ("preprocess", "proposals", "network", *SOLVE_STAGES)
 
 

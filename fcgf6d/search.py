@@ -17,6 +17,7 @@ from fcgf6d.estimator_config import EstimatorConfig
 from fcgf6d.exclusion import support_cells
 from fcgf6d.frames import PoseResult, PreparedScene, StageTimes
 from fcgf6d.geometry import backproject
+from fcgf6d.look_alikes import resolve_by_colour
 from fcgf6d.matching import mutual_nearest
 from fcgf6d.registration import (
     FEATURE_NAMES,
@@ -69,6 +70,7 @@ class ObjectSearch:
         self.obj_colors = entry.colors.cpu().numpy().astype(np.float64)
         self.spacing_mm = point_spacing_mm(self.obj_points)  # once per object, not once per scored pose
         self.outline = outline  # the outline evidence (0.5-1.5 ms per scored pose) only where it is used
+        self.turns = bundle.look_alikes(entry.id) if cfg.look_alike_margin is not None else np.zeros((0, 4, 4))
         lo, hi = self.obj_points.min(0), self.obj_points.max(0)
         self.box_centre_mm = 0.5 * (lo + hi)  # where training centred its crops, in model coordinates
         voxel = bundle.preprocess.voxel_mm
@@ -119,7 +121,11 @@ class ObjectSearch:
 
     def _score(self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray, n_pairs: int) -> Best:
         """The scored candidate of the pose (R, t) found by `reg`."""
-        features = confidence_features(
+        features = self._features(scene, reg, R, t, n_pairs)
+        return Best(float(self.confidence_model(features)), R, t, features, reg.inlier_count)
+
+    def _features(self, scene: PreparedScene, reg: Registration, R: np.ndarray, t: np.ndarray, n_pairs: int | None) -> np.ndarray:
+        return confidence_features(
             reg,
             self.obj_points,
             self.obj_normals,
@@ -134,7 +140,6 @@ class ObjectSearch:
             observation=scene.observation(),
             outline=self.outline,
         )
-        return Best(float(self.confidence_model(features)), R, t, features, reg.inlier_count)
 
     def with_outline(self, scene: PreparedScene, pose: PoseResult) -> PoseResult:
         """`pose` with the ``outline_continuity`` of its evidence computed (for a pose scored
@@ -147,6 +152,39 @@ class ObjectSearch:
         evidence = list(pose.evidence)
         evidence[FEATURE_NAMES.index("outline_continuity")] = share
         return dataclasses.replace(pose, evidence=tuple(evidence))
+
+    def resolve_look_alike(self, scene: PreparedScene, pose: PoseResult) -> PoseResult:
+        """`pose`, or the turned look-alike of it that the image's colours say is right
+        (`fcgf6d.look_alikes.resolve_by_colour`), ICP-polished with refine and rescored: the
+        registration's inlier statistics are kept, the pose's own evidence is computed anew."""
+        if len(self.turns) == 0 or scene.rgb is None or self.cfg.look_alike_margin is None:
+            return pose
+        start = time.perf_counter()
+        found = resolve_by_colour(
+            self.obj_points,
+            self.obj_normals,
+            self.obj_colors,
+            self.turns,
+            pose.R,
+            pose.t,
+            scene.depth_mm,
+            scene.rgb,
+            scene.K,
+            self.tol_mm,
+            self.spacing_mm,
+            self.cfg.look_alike_margin,
+        )
+        if found is not None:
+            R, t = self._refined(scene, *found) if self.refine else found
+            evidence = pose.evidence
+            kept = Registration(R, t, np.zeros(0, np.int64), pose.inliers, evidence[1], 0.0, 0, True, "kept")
+            features = self._features(scene, kept, R, t, None)
+            features[:3] = evidence[:3]  # the registration's statistics, not a refit's
+            pose = dataclasses.replace(
+                pose, R=R, t=t, confidence=float(self.confidence_model(features)), evidence=tuple(float(v) for v in features)
+            )
+        self.timings.add("look_alikes", (time.perf_counter() - start) * 1e3)
+        return pose
 
     def _refined(self, scene: PreparedScene, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Point-to-plane ICP of the model against the full-resolution depth around the pose."""

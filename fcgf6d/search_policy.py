@@ -32,6 +32,7 @@ stage; round 0's passes in "network" (with "queue", the wait for the device); th
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from typing import Any
@@ -132,9 +133,18 @@ class SearchPolicy:
         poses: list[PoseResult] = []
         not_found: list[int] = []
         for entry, _ in objects:
-            candidates = [p for p in poses_of(regions[entry.id]) if id(p) not in request.excluded]
-            chosen = choose_instances(entry, candidates, max_instances, search_floor, self.ranking_threshold)
-            chosen = self.report(request.searches[entry.id], scene, chosen, min_confidence)
+            search = request.searches[entry.id]
+            # Every candidate is checked against its look-alikes before the ranking: a region
+            # whose pose is turned back to front may hold the object another region only resembles.
+            candidates = [search.resolve_look_alike(scene, p) for p in poses_of(regions[entry.id]) if id(p) not in request.excluded]
+            if self.chooses_by_reported and self.reported is not None:
+                # Chosen by the confidence the caller gets (fitted on this checkpoint's renders,
+                # colour included); the ranking one still leads each region's own search.
+                scored = [self.reported_pose(request, entry.id, p) for p in candidates]
+                chosen = choose_instances(entry, scored, max_instances, min_confidence, self.reported[1])
+            else:
+                chosen = choose_instances(entry, candidates, max_instances, search_floor, self.ranking_threshold)
+                chosen = self.report(search, scene, chosen, min_confidence)
             poses.extend(chosen)
             if not chosen:
                 not_found.append(entry.id)
@@ -217,9 +227,27 @@ class SearchPolicy:
                 request.supports[id(pose)] = (pose, request.searches[oid].support(request.scene, pose))
             return request.supports[id(pose)][1]
 
-        confidences = {oid: [p.confidence for p in found] for oid, found in poses.items()}
+        confidences = {oid: [self.choosing_confidence(request, oid, p) for p in found] for oid, found in poses.items()}
         removed = excluded_candidates(confidences, support, share, self.cfg.proposal_exclusion_confidence)
         request.excluded = {id(poses[oid][i]) for oid, indices in removed.items() for i in indices}
+
+    @property
+    def chooses_by_reported(self) -> bool:
+        """Whether candidates compete by the reported confidence (`choose_by_reported`, on a
+        checkpoint whose ranking confidence is another one)."""
+        return self.cfg.choose_by_reported and self.reported is not None
+
+    def reported_pose(self, request: SearchRequest, oid: int, pose: PoseResult) -> PoseResult:
+        """`pose` with the reported confidence (its outline computed first where only that one
+        scores it)."""
+        assert self.reported is not None
+        outlined = request.searches[oid].with_outline(request.scene, pose) if self.outline_for_report else pose
+        return dataclasses.replace(outlined, confidence=float(self.reported[0](outlined.evidence)))
+
+    def choosing_confidence(self, request: SearchRequest, oid: int, pose: PoseResult) -> float:
+        """The confidence by which `pose` competes with other objects' candidates and settles
+        its own object's search: the reported one where `chooses_by_reported`, else the ranking one."""
+        return self.reported_pose(request, oid, pose).confidence if self.chooses_by_reported else pose.confidence
 
     # ------------------------------------------------------------------ round 0
 

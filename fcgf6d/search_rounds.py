@@ -88,7 +88,10 @@ def proposal_plan(policy: SearchPolicy, request: SearchRequest, entry: ObjectEnt
     stop = policy.cfg.proposal_stop_confidence
     for rank, proposal in enumerate(proposals):
         if rank > 0:
-            settled = any(r.best is not None and r.best.confidence >= stop and id(r.best) not in request.excluded for r in regions)
+            settled = any(
+                r.best is not None and id(r.best) not in request.excluded and policy.choosing_confidence(request, entry.id, r.best) >= stop
+                for r in regions
+            )
             if (request.max_instances == 1 and settled) or proposal.score < policy.cfg.proposal_min_score:
                 return  # proposals come best-scored first: the rest have less colour evidence still
             regions.append(Region(entry, proposal.bbox, None))

@@ -75,6 +75,9 @@ class Timings(BaseModel):
     registration: float
     total: float
     refine: float | None = Field(None, description="present when refine was requested")
+    look_alikes: float | None = Field(
+        None, description="extension: checking reported poses against their turned look-alikes by colour, for objects that have some"
+    )
     recentre: float | None = Field(None, description="extension: re-centred crops' cut and network pass, when the model recentres")
     fallback: float | None = Field(None, description="extension: fallback crops' cut and network pass, when the model falls back")
     proposals: float | None = Field(None, description="extension: ranking each object's proposals, when the request has no detections")

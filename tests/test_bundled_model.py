@@ -70,6 +70,35 @@ def fresh_frames() -> list:
     return [frame for scene_id in range(8) for frame in render_scene(catalogue, cfg, FRESH_SEED, scene_id, nthreads=1)]
 
 
+def test_only_objects_with_look_alikes_are_checked_and_the_check_keeps_right_poses(bundle, fresh_frames) -> None:
+    """Production's look-alikes: none for the declared-symmetric eggbox and glue or the ape; the
+    colour check runs (and is timed) only for objects that have some, and on fresh frames it
+    turns no right pose wrong."""
+    counts = {oid: len(bundle.look_alikes(oid)) for oid in bundle.objects}
+    assert counts[10] == counts[11] == counts[1] == 0, counts
+    assert counts[5] == 1, counts  # the can, turned half about its axis
+    frame = fresh_frames[0]
+    instances = [i for i in frame.instances if i.visib_fract >= 0.5]
+    detections = [Detection(i.obj_id, gt_box(np.asarray(i.mask_visib))) for i in instances]
+    answers = {}
+    for margin in (0.1, None):
+        estimator = PoseEstimator(bundle, EstimatorConfig(look_alike_margin=margin))
+        result = estimator.estimate(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections=detections)
+        checked = any(counts[d.object_id] for d in detections) and margin is not None
+        assert ("look_alikes" in result.timings_ms) == checked, result.timings_ms
+        answers[margin] = {p.object_id: p for p in result.poses}
+    for inst in instances:
+        entry = bundle.objects[inst.obj_id]
+        points = entry.points_mm.numpy().astype(np.float64)
+        R, t = np.asarray(inst.R_m2c), np.asarray(inst.t_m2c)
+        right = {
+            m: add_or_adds(points, R, t, a[inst.obj_id].R, a[inst.obj_id].t, entry.symmetric) < 0.1 * entry.diameter_mm
+            for m, a in answers.items()
+            if inst.obj_id in a
+        }
+        assert right.get(0.1, False) or not right.get(None, False), (inst.obj_id, right)
+
+
 def _solve_instances(bundle, estimator: PoseEstimator, frame) -> list[tuple[bool, float | None]]:
     """(ADD(S) < 0.1 d, confidence; None without a pose) for each instance (visib >= 0.5) of
     `frame`, each solved in its ground-truth visible box."""

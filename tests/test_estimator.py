@@ -193,7 +193,8 @@ def test_objects_solved_in_threads_give_the_serial_answer(scene) -> None:
         np.testing.assert_allclose(a.t, b.t, atol=1e-6)
         assert a.confidence == pytest.approx(b.confidence, abs=1e-9)
     assert got[1] == expected[1]
-    assert set(got[2]) == {"registration", "refine"} and got[2]["registration"] > 0
+    checked = {"look_alikes"} if any(len(bundle.look_alikes(i)) for i in ids) else set()  # the can has one
+    assert set(got[2]) == {"registration", "refine"} | checked and got[2]["registration"] > 0
 
 
 def test_unknown_object_and_bad_arguments_raise(scene) -> None:

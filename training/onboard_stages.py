@@ -239,16 +239,25 @@ def stage_calibrate(job: Job, records: dict[str, Any]) -> dict[str, Any]:
     from training.calibrate import calibrate
 
     b = job.budget
+    candidate = _candidate(job, records)
+    calib, cache = [job.path("splits", "calib")], job.path("calib_cache")
+    # Two rounds. The candidate's search ranks by geometry alone, which cannot tell two objects
+    # of one shape apart (ketchup and bbq sauce bottles); the first fit learns the objects'
+    # colours, and the second is fitted on the poses that the first one ranked, so that the
+    # service's search ranks by colour too and is the one the reported confidence was fitted
+    # under (HOPE calibration split, true boxes: 0.853 ranked by geometry, 0.888 by the first fit).
+    first = calibrate(candidate, calib, seed=0, max_frames=b.calib_frames, cache=cache)
     section = calibrate(
-        _candidate(job, records),
-        [job.path("splits", "calib")],
+        candidate.with_confidence({"model": first["model"], "threshold": first["threshold"]}),
+        calib,
         seed=0,
         eval_split=job.path("splits", "heldout"),
         real_negatives=job.real_negatives,
         max_frames=b.calib_frames,
         eval_max_frames=b.report_frames,
-        cache=job.path("calib_cache"),
+        cache=cache,
     )
+    section["calibration"]["ranking_fit"] = first["calibration"]["fit"]
     job.path("confidence.json").write_text(json.dumps(section, indent=1))
     report = section["calibration"]
     return {"confidence": str(job.path("confidence.json")), "fit": report["fit"], "held_out": report.get("held_out", {}).get("roc_auc")}
