@@ -240,7 +240,8 @@ def stage_calibrate(job: Job, records: dict[str, Any]) -> dict[str, Any]:
 
     b = job.budget
     candidate = _candidate(job, records)
-    calib, cache = [job.path("splits", "calib")], job.path("calib_cache")
+    calib: list[str | Path] = [job.path("splits", "calib")]
+    cache = job.path("calib_cache")
     # Two rounds. The candidate's search ranks by geometry alone, which cannot tell two objects
     # of one shape apart (ketchup and bbq sauce bottles); the first fit learns the objects'
     # colours, and the second is fitted on the poses that the first one ranked, so that the
