@@ -130,6 +130,8 @@ def time_once(
         # The same for the fallback crops of doubtful poses, when the model falls back.
         "fallback": timings.get("fallback", 0.0),
         "refine": timings.get("refine", 0.0),
+        # Checking reported poses against their objects' look-alikes, for objects that have some.
+        "look_alikes": timings.get("look_alikes", 0.0),
         "total": (end - start) * 1e3,
         "scene_points": float(scene.network_points),
     }
