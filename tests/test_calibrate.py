@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fcgf6d.estimator import Frame, PoseEstimator
+from fcgf6d.estimator import EstimatorConfig, Frame, PoseEstimator
 from fcgf6d.registration import FEATURE_NAMES, FEATURE_SIGNS, ConfidenceModel
 from fcgf6d.registration.outline import NO_EVIDENCE
 from model_store import ModelStore, default_root
@@ -100,18 +100,19 @@ def test_score_samples_counts_confident_wrong_answers() -> None:
 
 
 def test_a_kept_ranking_chooses_the_poses_and_the_fitted_model_reports_them(production, one_frame_split) -> None:
-    """A section with a "ranking": the search (and so every pose) is the ranking confidence's,
-    the reported confidence is the section's model on each pose's evidence, and the outline
-    evidence is computed because the reporting model scores it."""
+    """A section with a "ranking" and `choose_by_reported` off: the search (and so every pose) is
+    the ranking confidence's, the reported confidence is the section's model on each pose's
+    evidence, and the outline evidence is computed because the reporting model scores it."""
     reporter = ConfidenceModel(feature_names=("surface_agreement", "outline_continuity"), weights=(8.0, -6.0), bias=-3.0)
     ranking = {"model": production.ranking_model.model_dump(mode="json"), "threshold": production.ranking_threshold}
+    ranked_only = EstimatorConfig(choose_by_reported=False)
     split = PoseEstimator(
-        production.bundle.with_confidence({"model": reporter.model_dump(mode="json"), "threshold": 0.5, "ranking": ranking})
+        production.bundle.with_confidence({"model": reporter.model_dump(mode="json"), "threshold": 0.5, "ranking": ranking}), ranked_only
     )
     assert split.ranking_model == production.ranking_model and split.confidence_model == reporter
     sample = BopSplit(one_frame_split)[0]
     frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
-    plain = {p.object_id: p for p in production.estimate(frame).poses}
+    plain = {p.object_id: p for p in PoseEstimator(production.bundle, ranked_only).estimate(frame).poses}
     poses = split.estimate(frame).poses
     assert [p.object_id for p in poses] == sorted(plain)
     for pose in poses:
@@ -125,6 +126,9 @@ def test_a_kept_ranking_chooses_the_poses_and_the_fitted_model_reports_them(prod
     assert all(p.confidence >= floor for p in result.poses)
     below = {p.object_id for p in poses if p.confidence < floor}
     assert below and set(result.not_found) == below | (set(production.bundle.objects) - set(plain))
+    # Choosing by the reported confidence (the default), every answer still carries it.
+    chosen = PoseEstimator(split.bundle).estimate(frame).poses
+    assert chosen and all(p.confidence == pytest.approx(reporter(p.evidence)) for p in chosen)
 
 
 def test_calibrate_keeps_the_ranking_its_samples_were_chosen_by(production, one_frame_split, tmp_path) -> None:
