@@ -37,6 +37,9 @@ __all__ = ["ColourCheck", "colour_correlation", "look_alike_turns", "resolve_by_
 TURN_STEP_DEG = 15.0
 # Two look-alikes closer than this are one (the one that fits the model better is kept).
 DISTINCT_DEG = 10.0
+# The turned points whose distances to the surface are averaged: at most this many, evenly spread
+# (every bundled object has fewer, 805-1,535; more only refine the mean and cost time).
+MAX_TURNED_POINTS = 1600
 # Fewer depth-agreeing points than this and a correlation says nothing.
 MIN_POINTS = 20
 
@@ -70,8 +73,9 @@ def look_alike_turns(points_mm: np.ndarray, diameter_mm: float, share: float = 0
         for flip in flips:
             rotations += [_rotation_about(axes[:, i], a) @ flip for a in steps]
     stack = np.stack(rotations)  # (T, 3, 3)
-    turned = np.einsum("tij,nj->tni", stack, local)  # (T, N, 3)
-    displacement = np.linalg.norm(turned - local, axis=2).mean(1)
+    probe = local[np.unique(np.linspace(0, len(local) - 1, min(len(local), MAX_TURNED_POINTS)).astype(int))]
+    turned = np.einsum("tij,nj->tni", stack, probe)  # (T, P, 3)
+    displacement = np.linalg.norm(turned - probe, axis=2).mean(1)
     residual = cKDTree(local).query(turned.reshape(-1, 3))[0].reshape(len(stack), -1).mean(1)
     look_alike = (residual < share * diameter_mm) & (displacement > moved * diameter_mm)
     kept: list[np.ndarray] = []
