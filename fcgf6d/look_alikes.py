@@ -48,6 +48,20 @@ def _rotation_about(axis: np.ndarray, degrees: float) -> np.ndarray:
     return Rotation.from_rotvec(np.deg2rad(degrees) * axis / np.linalg.norm(axis)).as_matrix()
 
 
+def _principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The centroid (3,) of points (N, 3) and their principal axes, (3, 3) columns."""
+    centre = points.mean(0)
+    return centre, np.linalg.eigh(np.cov((points - centre).T))[1]
+
+
+def _turn_about(rot: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(4, 4) the rotation `rot` (3, 3) about the point `centre` (3,)."""
+    turn = np.eye(4)
+    turn[:3, :3] = rot
+    turn[:3, 3] = centre - rot @ centre
+    return turn
+
+
 def look_alike_turns(points_mm: np.ndarray, diameter_mm: float, share: float = 0.03, moved: float = 0.1) -> np.ndarray:
     """(K, 4, 4) float64 model-frame transforms (mm) that geometry cannot tell from the identity
     but ADD can: the mean distance from each turned point to the nearest model point is under
@@ -63,9 +77,8 @@ def look_alike_turns(points_mm: np.ndarray, diameter_mm: float, share: float = 0
         raise ValueError(f"points_mm must be (N >= 4, 3), got {points.shape}")
     if diameter_mm <= 0 or share <= 0 or moved <= 0:
         raise ValueError(f"diameter_mm, share and moved must be positive, got {diameter_mm}, {share}, {moved}")
-    centre = points.mean(0)
+    centre, axes = _principal_frame(points)
     local = points - centre
-    _, axes = np.linalg.eigh(np.cov(local.T))
     steps = np.arange(0.0, 360.0, TURN_STEP_DEG)
     rotations = []
     for i in range(3):
@@ -82,12 +95,7 @@ def look_alike_turns(points_mm: np.ndarray, diameter_mm: float, share: float = 0
     for n in np.flatnonzero(look_alike)[np.argsort(residual[look_alike], kind="stable")]:
         if all(np.rad2deg(Rotation.from_matrix(stack[n] @ k.T).magnitude()) >= DISTINCT_DEG for k in kept):
             kept.append(stack[n])
-    transforms = np.zeros((len(kept), 4, 4))
-    for n, rot in enumerate(kept):
-        transforms[n, :3, :3] = rot
-        transforms[n, :3, 3] = centre - rot @ centre
-        transforms[n, 3, 3] = 1.0
-    return transforms
+    return np.stack([_turn_about(rot, centre) for rot in kept]) if kept else np.zeros((0, 4, 4))
 
 
 def turned_pose(R: np.ndarray, t: np.ndarray, turn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -152,18 +160,9 @@ def _check(
 def _fine_turns(points_mm: np.ndarray) -> np.ndarray:
     """(F, 4, 4) model-frame turns of up to one `TURN_STEP_DEG` step about the points' centroid
     along each principal axis: the sweep that puts a coarse pose on the label."""
-    centre = points_mm.mean(0)
-    _, axes = np.linalg.eigh(np.cov((points_mm - centre).T))
-    out = []
-    for i in range(3):
-        for a in np.linspace(-TURN_STEP_DEG, TURN_STEP_DEG, 7):
-            if a == 0:
-                continue
-            turn = np.eye(4)
-            turn[:3, :3] = _rotation_about(axes[:, i], a)
-            turn[:3, 3] = centre - turn[:3, :3] @ centre
-            out.append(turn)
-    return np.stack(out)
+    centre, axes = _principal_frame(points_mm)
+    angles = [a for a in np.linspace(-TURN_STEP_DEG, TURN_STEP_DEG, 7) if a != 0]
+    return np.stack([_turn_about(_rotation_about(axes[:, i], a), centre) for i in range(3) for a in angles])
 
 
 def resolve_by_colour(

@@ -239,10 +239,12 @@ class SearchPolicy:
 
     def reported_pose(self, request: SearchRequest, oid: int, pose: PoseResult) -> PoseResult:
         """`pose` with the reported confidence (its outline computed first where only that one
-        scores it)."""
+        scores it), once per pose and request."""
         assert self.reported is not None
-        outlined = request.searches[oid].with_outline(request.scene, pose) if self.outline_for_report else pose
-        return dataclasses.replace(outlined, confidence=float(self.reported[0](outlined.evidence)))
+        if id(pose) not in request.reported_poses:
+            outlined = request.searches[oid].with_outline(request.scene, pose) if self.outline_for_report else pose
+            request.reported_poses[id(pose)] = (pose, dataclasses.replace(outlined, confidence=float(self.reported[0](outlined.evidence))))
+        return request.reported_poses[id(pose)][1]
 
     def choosing_confidence(self, request: SearchRequest, oid: int, pose: PoseResult) -> float:
         """The confidence by which `pose` competes with other objects' candidates and settles

@@ -75,6 +75,9 @@ class SearchRequest:
     excluded: set[int] = field(default_factory=set)  # id() of poses scene exclusion removed
     # id(pose) -> (the pose, its support_cells); holding the pose keeps its id from being reused
     supports: dict[int, tuple[PoseResult, np.ndarray]] = field(default_factory=dict)
+    # Each pose with its reported confidence (SearchPolicy.reported_pose), made once however
+    # often the rounds, the exclusion and the choice ask; the pose is kept so its id stays its own.
+    reported_poses: dict[int, tuple[PoseResult, PoseResult]] = field(default_factory=dict)
     first_passes: list[Future[PassResult]] = field(default_factory=list)  # round 0's, in submission order
 
     def stop_if_asked(self, where: str) -> None:

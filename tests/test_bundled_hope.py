@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fcgf6d.estimator import Detection, Frame, PoseEstimator
-from fcgf6d.metrics import add_or_adds
+from fcgf6d.estimator import PoseEstimator
 from fcgf6d.objects import load_catalogue
 from model_store import ModelStore, default_root
 from paths import HOPE_MODELS
-from training.evaluate import gt_box, load_bundle_from_store
+from pose_checks import solve_boxed_instances
+from training.evaluate import load_bundle_from_store
 
 pytestmark = pytest.mark.model
 
@@ -52,26 +52,6 @@ def test_hope_poses_fresh_frames_in_their_boxes(bundle) -> None:
     cfg = SynthConfig(frames_per_scene=1, layout=LayoutConfig(free_rotation_prob=0.5))
     frames = [frame for scene_id in range(6) for frame in render_scene(catalogue, cfg, FRESH_SEED, scene_id, nthreads=1)]
     estimator = PoseEstimator(bundle)
-    right = []
-    for frame in frames:
-        instances = [i for i in frame.instances if i.visib_fract >= 0.5]
-        for inst in instances:
-            box = gt_box(np.asarray(inst.mask_visib))
-            result = estimator.estimate(
-                Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections=[Detection(inst.obj_id, box)], objects=[inst.obj_id]
-            )
-            if not result.poses:
-                right.append(False)
-                continue
-            entry = bundle.objects[inst.obj_id]
-            err = add_or_adds(
-                entry.points_mm.numpy().astype(np.float64),
-                np.asarray(inst.R_m2c),
-                np.asarray(inst.t_m2c),
-                result.poses[0].R,
-                result.poses[0].t,
-                False,
-            )
-            right.append(bool(err < 0.1 * entry.diameter_mm))
+    right = [found for frame in frames for found, _ in solve_boxed_instances(bundle, estimator, frame)]
     assert len(right) >= 8
     assert np.mean(right) >= MIN_FOUND, right

@@ -17,6 +17,7 @@ from fcgf6d.metrics import add_or_adds
 from fcgf6d.objects import LMO_NAMES, load_catalogue
 from model_store import ModelStore, default_root
 from paths import LMO_MODELS
+from pose_checks import solve_boxed_instances
 from training.evaluate import gt_box, load_bundle_from_store
 
 pytestmark = pytest.mark.model
@@ -99,35 +100,9 @@ def test_only_objects_with_look_alikes_are_checked_and_the_check_keeps_right_pos
         assert right.get(0.1, False) or not right.get(None, False), (inst.obj_id, right)
 
 
-def _solve_instances(bundle, estimator: PoseEstimator, frame) -> list[tuple[bool, float | None]]:
-    """(ADD(S) < 0.1 d, confidence; None without a pose) for each instance (visib >= 0.5) of
-    `frame`, each solved in its ground-truth visible box."""
-    instances = [i for i in frame.instances if i.visib_fract >= 0.5]
-    detections = [Detection(inst.obj_id, gt_box(np.asarray(inst.mask_visib))) for inst in instances]
-    scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections)
-    feats = estimator.scene_features([scene])[0]
-    results = []
-    for inst, det in zip(instances, detections):
-        poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=[det])
-        if not poses:
-            results.append((False, None))
-            continue
-        entry = bundle.objects[inst.obj_id]
-        err = add_or_adds(
-            entry.points_mm.numpy().astype(np.float64),
-            np.asarray(inst.R_m2c),
-            np.asarray(inst.t_m2c),
-            poses[0].R,
-            poses[0].t,
-            entry.symmetric,
-        )
-        results.append((bool(err < 0.1 * entry.diameter_mm), poses[0].confidence))
-    return results
-
-
 @pytest.fixture(scope="module")
 def production_results(bundle, production, fresh_frames) -> list[tuple[bool, float | None]]:
-    return [r for frame in fresh_frames for r in _solve_instances(bundle, production, frame)]
+    return [r for frame in fresh_frames for r in solve_boxed_instances(bundle, production, frame)]
 
 
 @pytest.mark.slow
@@ -203,7 +178,7 @@ def test_fallback_crops_only_ever_replace_doubtful_poses_with_more_confident_one
         pytest.skip("production serves without fallback crops")
     without = PoseEstimator(bundle, EstimatorConfig(fallback=False))
     on = production_results
-    off = [r for frame in fresh_frames for r in _solve_instances(bundle, without, frame)]
+    off = [r for frame in fresh_frames for r in solve_boxed_instances(bundle, without, frame)]
     threshold = production.instance_threshold
     assert len(on) == len(off) >= 25
     checked_confident = 0
