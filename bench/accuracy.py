@@ -43,7 +43,7 @@ def evaluate_fpfh(bundle, split: str, prior: str, max_frames: int | None, min_vi
     records = []
     for index in range(min(len(reader), max_frames or len(reader))):
         sample = reader[index]
-        scene = estimator.prepare(Frame(sample.rgb, sample.depth_mm, sample.K, 1.0))
+        scene = estimator.prepare(Frame(sample.rgb, sample.depth_mm, sample.K, 1.0), estimator.request())
         # The depth `prepare` hole-filled, so both methods see the same surface.
         cloud = backproject(scene.depth_mm, scene.K)
         near = cloud.points_mm[:, 2] <= pre.max_depth_mm

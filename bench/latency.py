@@ -1,4 +1,4 @@
-"""Benchmark: per-stage latency of one estimate (decode, preprocess, proposals, network, proposal crops, registration, recentre, fallback, total).
+"""Benchmark: per-stage latency of one estimate (decode, then `fcgf6d.frames.ESTIMATE_STAGES`, total).
 
 In-process, with the service's own decoding and the real estimator, on rendered frames; for 1,
 4 and 8 objects asked for, at 20,000 and 50,000 scene points (the checkpoint's `scene_points`
@@ -109,32 +109,20 @@ def time_once(
     rgb, depth = decode_rgb(rgb_png, 1 << 26), decode_depth(depth_png, 1 << 26)
     decoded = time.perf_counter()
     # The service tells `prepare` the objects asked for, so that crops alone can go through the network.
-    scene = estimator.prepare(Frame(rgb, depth, K, 1.0), detections, objects=objects if skip_whole else None)
+    request = estimator.request(objects if skip_whole else None, detections)
+    scene = estimator.prepare(Frame(rgb, depth, K, 1.0), request)
     prepared = time.perf_counter()
     # As the service: the solve sends its clouds to the device thread (estimator.use_threads) and
     # searches each object as its pass comes back, so "network" overlaps "registration".
-    _, _, timings = estimator.solve(scene, None, objects=objects, detections=detections)
+    asked = request.part(objects, [d for d in request.detections if d.object_id in objects])
+    _, _, timings = estimator.solve(scene, None, asked)
     end = time.perf_counter()
-    return {
-        # Without detections `prepare` also ranks the proposals (reported on their own).
-        "decode": (decoded - start) * 1e3,
-        "proposals": scene.timings_ms.get("proposals", 0.0),
-        "preprocess": (prepared - decoded) * 1e3 - scene.timings_ms.get("proposals", 0.0),
-        "network": timings.get("network", 0.0),
-        # Without detections: the later-ranked proposal crops' cut and network pass.
-        "proposal_crops": timings.get("proposal_crops", 0.0),
-        "registration": timings.get("registration", 0.0),
-        # Cutting the second, re-centred crop of each detection and its network pass, when the model
-        # recentres (its search is in registration).
-        "recentre": timings.get("recentre", 0.0),
-        # The same for the fallback crops of doubtful poses, when the model falls back.
-        "fallback": timings.get("fallback", 0.0),
-        "refine": timings.get("refine", 0.0),
-        # Checking reported poses against their objects' look-alikes, for objects that have some.
-        "look_alikes": timings.get("look_alikes", 0.0),
-        "total": (end - start) * 1e3,
-        "scene_points": float(scene.network_points),
-    }
+    # Every stage of ESTIMATE_STAGES (0 where it did not run: docs/service.md lists what each
+    # covers); without detections `prepare` also ranks the proposals, reported on their own.
+    proposals_ms = scene.timings_ms.get("proposals", 0.0)
+    stages = {stage: timings.get(stage, 0.0) for stage in ESTIMATE_STAGES}
+    stages.update(proposals=proposals_ms, preprocess=(prepared - decoded) * 1e3 - proposals_ms)
+    return {"decode": (decoded - start) * 1e3, **stages, "total": (end - start) * 1e3, "scene_points": float(scene.network_points)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         "--estimator",
         default=None,
         metavar="JSON",
-        help="estimator settings over the checkpoint's, e.g. '{\"recentre\": false}' (the flags above win)",
+        help="estimator settings over the checkpoint's, e.g. '{\"fallback\": false}' (the flags above win)",
     )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)

@@ -68,7 +68,7 @@ def trace_split(estimator: PoseEstimator, split: Path, max_frames: int | None) -
         sample = reader[index]
         frame = Frame(rgb=sample.rgb, depth=sample.depth_mm, K=sample.K, depth_scale=1.0)
         start = time.perf_counter()
-        scene = estimator.prepare(frame, [], objects=sorted(bundle.objects))
+        scene = estimator.prepare(frame, estimator.request())
         network_start = time.perf_counter()
         feats = estimator.scene_features([scene])[0]
         totals["network_ms"] = totals.get("network_ms", 0.0) + (time.perf_counter() - network_start) * 1e3
@@ -220,7 +220,7 @@ def main() -> int:
             + ", ".join(f"{k[:-3]} {v / frames:.0f} ms" for k, v in totals.items() if k.endswith("_ms"))
             + f"; {per_crop_ms:.0f} ms per crop (search + later-rank network share)"
         )
-    threshold = estimator.instance_threshold
+    threshold = estimator.reported_threshold
     rows = []
     grid = itertools.product(
         [int(v) for v in args.per_object.split(",")],

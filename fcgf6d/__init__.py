@@ -7,6 +7,11 @@ The public face of the package, for scripts and notebooks:
     estimator = PoseEstimator(bundle)                 # a ModelBundle (training.evaluate.load_bundle_from_store)
     result = estimator.estimate(Frame(rgb, depth, K), detections=[Detection(1, (x, y, w, h))])
 
+    # The stages apart (one scene, several solves): a PoseRequest, resolved once, carried through.
+    request = estimator.request(objects=[1, 5], detections=[Detection(1, (x, y, w, h))])
+    scene = estimator.prepare(Frame(rgb, depth, K), request)
+    poses, not_found, timings = estimator.solve(scene)              # or solve(scene, None, request.part([5]))
+
 The names load lazily (PEP 562), so that ``import fcgf6d.geometry`` does not pull in torch and
 the networks; type checkers see them through the imports below. docs/ARCHITECTURE.md lists every
 module's contract.
@@ -24,6 +29,7 @@ if TYPE_CHECKING:
     from fcgf6d.frames import Cancelled, Detection, EstimateResult, Frame, PoseResult
     from fcgf6d.metrics import add, add_or_adds, adds
     from fcgf6d.passes import DeviceQueue, InlinePasses
+    from fcgf6d.pose_request import PoseRequest
     from fcgf6d.registration import ConfidenceModel, RegistrationConfig, register
 
 _EXPORTS: dict[str, str] = {
@@ -42,6 +48,7 @@ _EXPORTS: dict[str, str] = {
     "adds": "fcgf6d.metrics",
     "DeviceQueue": "fcgf6d.passes",
     "InlinePasses": "fcgf6d.passes",
+    "PoseRequest": "fcgf6d.pose_request",
     "ConfidenceModel": "fcgf6d.registration",
     "RegistrationConfig": "fcgf6d.registration",
     "register": "fcgf6d.registration",
@@ -58,6 +65,7 @@ __all__ = [
     "InlinePasses",
     "ModelBundle",
     "ObjectEntry",
+    "PoseRequest",
     "PoseEstimator",
     "PoseResult",
     "PreprocessConfig",

@@ -53,11 +53,10 @@ class PreprocessConfig(BaseModel):
     crop_factor: float | None = Field(
         None, gt=0, description="trained on crops of this x diameter: detections are cropped alike at run time"
     )
-    crop_resolution: Literal["full", "sampled"] = Field(
+    crop_resolution: Literal["full"] = Field(
         "full",
         description="full: a detection crop is voxelised from every depth pixel inside it, as training "
-        "voxelises its crops; sampled: the crop keeps only the frame's V_S sampled voxels (~1/8 of "
-        "them at 5 mm), which manifests written before this field recorded their metrics with",
+        "voxelises its crops (the older 'sampled' crops are retired: docs/estimator_settings.md)",
     )
     measured_depth: Literal["kept", "smoothed"] = Field(
         "kept",
@@ -177,12 +176,18 @@ def manifest_preprocess(manifest: dict[str, Any]) -> PreprocessConfig:
     """The preprocessing a version's metrics were measured with (its manifest's `preprocess`).
 
     Raises:
-        pydantic.ValidationError: a field is invalid.
+        ValueError: a field is invalid (pydantic.ValidationError), or the checkpoint asks for
+            retired 'sampled' crops.
     """
     pre_fields = dict(manifest["preprocess"])
     # Manifests older than `crop_resolution` were measured (and their confidence calibrated) on
-    # crops of the frame's sample: keep serving them the way their recorded metrics say.
-    pre_fields.setdefault("crop_resolution", "sampled")
+    # crops of the frame's sample, which this version no longer cuts: refuse them by name rather
+    # than serve them unlike their recorded metrics.
+    if pre_fields.get("crop_factor") is not None and pre_fields.get("crop_resolution", "sampled") == "sampled":
+        raise ValueError(
+            "this checkpoint was measured on 'sampled' detection crops, retired in this version "
+            "(docs/estimator_settings.md, 'Retired'): serve it with an older release or retrain it"
+        )
     # ... and, older than `measured_depth`, on depth whose measured pixels the hole filling moved.
     pre_fields.setdefault("measured_depth", "smoothed")
     return PreprocessConfig.model_validate(pre_fields)

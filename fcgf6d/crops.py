@@ -2,8 +2,7 @@
 
 Training voxelises the points within `preprocess.crop_factor` x the object's diameter of the
 object's true centre. At run time the centre is the median of the detection box's points, or a
-given one: `EstimatorConfig.recentre` passes the centre of a found pose, and
-`EstimatorConfig.fallback` the alternatives of `fallback_centres`.
+given one: `EstimatorConfig.fallback` passes the alternatives of `fallback_centres`.
 """
 
 from __future__ import annotations
@@ -24,25 +23,23 @@ def cut_crop(
     points_mm: np.ndarray,
     colors: np.ndarray,
     pixels: np.ndarray,
-    coords: np.ndarray | None,
     det: Detection,
     bundle: ModelBundle,
     rng: np.random.Generator,
     centre: np.ndarray | None = None,
 ) -> SceneCrop | None:
     """The points of (points_mm (N, 3) mm, colors (N, 3), pixels (N, 2)) within crop_factor x
-    diameter of `centre` (3,) mm (default: the median of those inside the detection box).
-    coords None: voxelise them at Q (at most V_S voxels), as training did; else they are voxels
-    already, with these (N, 3) coordinates. None for an unknown object or fewer than 3 points in
-    the box."""
+    diameter of `centre` (3,) mm (default: the median of those inside the detection box),
+    voxelised at Q (at most V_S voxels) as training voxelised its crops. None for an unknown
+    object or fewer than 3 points in the box."""
     pre = bundle.preprocess
     entry = bundle.objects.get(int(det.object_id))
     in_box = points_in_boxes(pixels, [det.bbox])
     if entry is None or in_box.sum() < 3:
         return None
     # The median of the box's points lands near the object when it fills most of its box;
-    # background and occluders pull it off (training centred its crops on the true centre),
-    # which is what `recentre` mends once a pose is known (docs/registration.md).
+    # background and occluders pull it off (training centred its crops on the true centre);
+    # a doubtful pose's fallback crops try other centres.
     if centre is None:
         centre = det.centre_mm if det.centre_mm is not None else np.median(points_mm[in_box], axis=0)
     radius = float(pre.crop_factor) * entry.diameter_mm
@@ -50,12 +47,9 @@ def cut_crop(
     # ball), then the ball test on the few points left: the same points as testing all of them.
     slab = np.flatnonzero(np.abs(points_mm[:, 2] - centre[2]) <= radius * (1.0 + 1e-9))
     inside = slab[((points_mm[slab] - centre) ** 2).sum(1) <= radius**2]
-    if coords is None:
-        vox = voxelize(points_mm[inside], pre.voxel_mm, mode="random", rng=rng)
-        sel = sample_indices(len(vox.representative), pre.scene_points, rng)
-        rows, crop_coords = inside[vox.representative[sel]], vox.coords[sel]
-    else:
-        rows, crop_coords = inside, coords[inside]
+    vox = voxelize(points_mm[inside], pre.voxel_mm, mode="random", rng=rng)
+    sel = sample_indices(len(vox.representative), pre.scene_points, rng)
+    rows, crop_coords = inside[vox.representative[sel]], vox.coords[sel]
     return SceneCrop(
         int(det.object_id),
         tuple(det.bbox),

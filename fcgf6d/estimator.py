@@ -8,13 +8,13 @@ The types they pass around live in `fcgf6d.frames` (re-exported here).
 from __future__ import annotations
 
 import time
-from typing import Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
 
 from fcgf6d.bundle import ModelBundle
-from fcgf6d.crops import crops_of, cut_crop
+from fcgf6d.crops import cut_crop
 from fcgf6d.estimator_config import MAX_PROPOSALS, EstimatorConfig, merge_settings
 from fcgf6d.features import compute_features
 from fcgf6d.frames import (
@@ -28,12 +28,14 @@ from fcgf6d.frames import (
     points_in_boxes,
 )
 from fcgf6d.geometry import backproject, fill_depth_holes, sample_indices, voxelize
+from fcgf6d.pose_request import PoseRequest, resolve_request
 from fcgf6d.proposals import chroma_histogram, is_neutral, object_proposals, proposal_detections
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search_policy import SearchPolicy
 
 __all__ = [
     "Detection",
+    "PoseRequest",
     "EstimateResult",
     "EstimatorConfig",
     "Frame",
@@ -63,18 +65,18 @@ class PoseEstimator:
         self.confidence_model = ConfidenceModel.model_validate(calibrated["model"]) if calibrated else ConfidenceModel.default()
         # Second and later instances must pass the calibrated decision threshold, so that the
         # greedy search stops at clutter instead of returning max_instances poses every time.
-        self.instance_threshold = float(calibrated["threshold"]) if calibrated else 0.5
+        self.reported_threshold = float(calibrated["threshold"]) if calibrated else 0.5
         # A section may keep the confidence its poses were calibrated under ("ranking", written by
         # training.calibrate): that one chooses among candidates, so the search is the one the
         # calibration saw, and the fitted model only reports.
         ranking = (calibrated or {}).get("ranking")
         self.ranking_model = ConfidenceModel.model_validate(ranking["model"]) if ranking else self.confidence_model
-        self.ranking_threshold = float(ranking["threshold"]) if ranking else self.instance_threshold
+        self.ranking_threshold = float(ranking["threshold"]) if ranking else self.reported_threshold
         # Each object's colour, as the proposals compare it with a frame's (computed once).
         self.chroma = {
             obj_id: chroma_histogram(entry.colors.cpu().numpy(), self.cfg.proposal.chroma_bins) for obj_id, entry in bundle.objects.items()
         }
-        reported = (self.confidence_model, self.instance_threshold) if ranking else None
+        reported = (self.confidence_model, self.reported_threshold) if ranking else None
         self.policy = SearchPolicy(bundle, self.cfg, self.ranking_model, self._cloud_features, self.ranking_threshold, reported)
         self.use_threads = self.policy.threads.use  # the engine sends the passes to its device thread
         self.proposal_counts = {
@@ -82,31 +84,36 @@ class PoseEstimator:
             for obj_id, entry in bundle.objects.items()
         }
 
-    def prepare(
+    def request(
         self,
-        frame: Frame,
-        detections: Sequence[Detection] = (),
-        rng: np.random.Generator | None = None,
         objects: Sequence[int | str] | None = None,
-        instances: int | Mapping[int, int] = 1,
-    ) -> PreparedScene:
-        """Hole-fill, back-project, sample V_S points and voxelise at the checkpoint's Q.
+        detections: Sequence[Detection] = (),
+        max_instances: int = 1,
+        min_confidence: float = 0.0,
+        refine: bool = False,
+        instances: Mapping[int, int] | None = None,
+    ) -> PoseRequest:
+        """What an estimate asks, resolved against this model once (`fcgf6d.pose_request`):
+        `objects` ids or names (None: every object), `detections` box priors (boxes of objects
+        not asked for are dropped), `instances` per-object counts to prepare for (default
+        `max_instances`).
+
+        Raises:
+            KeyError: an object the model does not know; ValueError: a number out of range.
+        """
+        return resolve_request(self.bundle, objects, detections, max_instances, min_confidence, refine, instances)
+
+    def prepare(self, frame: Frame, request: PoseRequest, rng: np.random.Generator | None = None) -> PreparedScene:
+        """Hole-fill, back-project, sample V_S points and voxelise at the checkpoint's Q, for `request`.
 
         When the checkpoint was trained on object crops (`preprocess.crop_factor`), each detection
         also gets a crop as in training: the points within crop_factor x diameter of the median of
-        the points inside its box, voxelised from the full-resolution cloud (or taken from the V_S
-        sample when `preprocess.crop_resolution` is "sampled"). With `EstimatorConfig.proposals`
-        (and full-resolution crops) every object asked for without a box gets proposals instead
-        (`fcgf6d.proposals`): its first-ranked one is cut as a crop, and the whole-scene sample
-        is left out.
-
-        Args:
-            objects: the objects `solve` will be asked for (None: all). When each of them has a
-                full-resolution crop, the whole-scene sample is left out (`has_whole` False):
-                only the crops go through the network, and `solve` refuses other objects.
-            instances: how many instances `solve` will be asked for (`max_instances`), for every
-                object or per object id (others 1); with `proposals_per_instance` it multiplies
-                an object's proposals.
+        the points inside its box, voxelised from the full-resolution cloud. With
+        `EstimatorConfig.proposals` every object asked for without a box gets proposals instead
+        (`fcgf6d.proposals`, as many as its `request.instances` count asks for): its first-ranked
+        one is cut as a crop. When every asked-for object has a crop the whole-scene sample is left
+        out (`has_whole` False): only the crops go through the network. The scene keeps `request`:
+        `solve` searches it, or a part of it.
         """
         start = time.perf_counter()
         pre = self.bundle.preprocess
@@ -121,13 +128,12 @@ class PoseEstimator:
         keep = cloud.points_mm[:, 2] <= pre.max_depth_mm
         points, colors, pixels = cloud.points_mm[keep], cloud.colors[keep], cloud.pixels[keep]
         crops: list[SceneCrop] = []
-        cropless: set[tuple[int, tuple[float, ...]]] = set()
-        wanted = None if objects is None else {self.bundle.object_by_ref(o).id for o in objects}
+        wanted = set(request.ids)
+        detections: Sequence[Detection] = request.detections
         proposals = None
-        uses_crops = pre.crop_factor is not None and pre.crop_resolution == "full"
+        uses_crops = pre.crop_factor is not None
         # Objects without a box are searched around their proposals (fcgf6d.search_policy).
-        boxed = {int(d.object_id) for d in detections}
-        unboxed = [i for i in (sorted(wanted) if wanted is not None else sorted(self.bundle.objects)) if i not in boxed]
+        unboxed = request.box_free
         if unboxed and uses_crops and self.cfg.proposals:
             proposal_start = time.perf_counter()
             proposals = object_proposals(
@@ -136,19 +142,18 @@ class PoseEstimator:
                 frame.K,
                 depth_mm.shape,
                 [(i, self.bundle.objects[i].diameter_mm, self.chroma[i]) for i in unboxed],
-                self._proposal_counts(instances),
+                self._proposal_counts(request.instances),
                 self.cfg.proposal,
             )
             detections = [*detections, *proposal_detections(proposals, 0)]
             proposals_ms = (time.perf_counter() - proposal_start) * 1e3
         if uses_crops:
-            # Training voxelises each crop from the full-resolution cloud; the frame's V_S sample
-            # holds ~1/8 of a crop's voxels at 5 mm ("sampled", kept for older checkpoints).
-            cut = [(det, cut_crop(points, colors, pixels, None, det, self.bundle, crop_rng)) for det in detections]
+            # Training voxelises each crop from the full-resolution cloud (the frame's V_S sample
+            # holds ~1/8 of a crop's voxels at 5 mm).
+            cut = [(det, cut_crop(points, colors, pixels, det, self.bundle, crop_rng)) for det in detections]
             crops = [c for _, c in cut if c is not None]
-            cropless = {(int(det.object_id), tuple(det.bbox)) for det, c in cut if c is None}
-        crop_source = (points, colors, pixels) if proposals is not None or (crops and (self.cfg.recentre or self.cfg.fallback)) else None
-        has_whole = proposals is None and not (wanted is not None and crops and wanted <= {c.object_id for c in crops})
+        crop_source = (points, colors, pixels) if proposals is not None or (crops and self.cfg.fallback) else None
+        has_whole = proposals is None and not (crops and wanted <= {c.object_id for c in crops})
         if has_whole:
             # Voxelise first, then sample voxels: V_S counts occupied voxels, as the network sees them.
             vox = voxelize(points, pre.voxel_mm, mode="random", rng=rng)
@@ -168,11 +173,8 @@ class PoseEstimator:
             crop_source=crop_source,
             proposals=proposals,
             rgb=np.asarray(frame.rgb),
-            cropless_boxes=cropless,
+            request=request,
         )
-        if pre.crop_factor is not None and pre.crop_resolution == "sampled":
-            source = (prepared.points_mm, prepared.colors, prepared.pixels, prepared.coords)
-            prepared.crops = [c for det in detections if (c := cut_crop(*source, det, self.bundle, crop_rng)) is not None]
         prepared.timings_ms["preprocess"] = (time.perf_counter() - start) * 1e3
         if proposals is not None:
             prepared.timings_ms["proposals"] = proposals_ms
@@ -215,34 +217,33 @@ class PoseEstimator:
     def solve(
         self,
         scene: PreparedScene,
-        scene_feats: SceneFeatures | torch.Tensor | None,
-        objects: Sequence[int | str] | None = None,
-        detections: Sequence[Detection] = (),
-        max_instances: int = 1,
-        min_confidence: float = 0.0,
-        refine: bool = False,
+        scene_feats: SceneFeatures | torch.Tensor | None = None,
+        request: PoseRequest | None = None,
         should_stop: Callable[[], bool] | None = None,
     ) -> tuple[list[PoseResult], list[int], dict[str, float]]:
-        """Poses for the requested objects (all when None) in one prepared frame.
+        """Poses for the request the scene was prepared for, or for `request`, a part of it
+        (`PoseRequest.part`).
 
         Args:
             scene: the prepared frame; scene_feats: its features on the device (`scene_features`),
                 or None: the search sends its clouds through the policy's passes itself, and
                 the timings gain "network", "queue" and "batch_size" (`fcgf6d.search_policy`).
-            objects: ids or names; unknown ones raise KeyError (the caller validates first).
-            detections: boxes restricting the scene points used for their object; objects
-                without one are searched around their proposals when the scene has them.
-                `fcgf6d.search_policy` says which regions are searched and how poses are chosen.
-            max_instances: instances per object: inside a region found greedily (after a pose
-                its supporting scene points are removed and the search repeats); across regions
-                the most confident, at least half a diameter apart.
-            min_confidence: poses below it are dropped; second and later instances must also
-                reach the calibrated threshold.
-            refine: point-to-plane ICP on the full-resolution depth after RANSAC.
+            request: what to solve (default `scene.request`). Boxes restrict the scene points
+                used for their object; objects without one are searched around their proposals
+                when the scene has them. `fcgf6d.search_policy` says which regions are searched
+                and how poses are chosen: up to `max_instances` per object, inside a region
+                found greedily, across regions the most confident at least half a diameter
+                apart; poses below `min_confidence` are dropped, and second and later instances
+                must also reach the calibrated threshold; `refine` runs point-to-plane ICP on
+                the full-resolution depth after RANSAC.
             should_stop: checked before each object's search; when it returns True the solve
                 raises `Cancelled` (a caller that gave up frees its thread within one object).
         Returns:
             (poses sorted by object id then instance, ids not found, stage timings in ms).
+
+        Raises:
+            ValueError: features that do not fit the scene, or a `request` that is not a part
+                of the one the scene was prepared for.
         """
         if isinstance(scene_feats, torch.Tensor):
             scene_feats = SceneFeatures(whole=scene_feats)
@@ -250,41 +251,22 @@ class PoseEstimator:
             raise ValueError(f"scene_feats has {scene_feats.whole.shape[0]} rows for {scene.points_mm.shape[0]} points")
         if scene_feats is not None and len(scene_feats.crops) != len(scene.crops):
             raise ValueError(f"{len(scene_feats.crops)} crop features for {len(scene.crops)} crops")
-        if max_instances < 1:
-            raise ValueError(f"max_instances must be >= 1, got {max_instances}")
-        entries = (
-            [self.bundle.objects[i] for i in sorted(self.bundle.objects)]
-            if objects is None
-            else sorted({e.id: e for e in (self.bundle.object_by_ref(o) for o in objects)}.values(), key=lambda e: e.id)
-        )
-        boxes: dict[int, list[tuple[float, float, float, float]]] = {}
-        for det in detections:
-            boxes.setdefault(int(det.object_id), []).append(det.bbox)
-        if scene.proposals is not None:
-            unknown = [e.id for e in entries if e.id not in boxes and e.id not in scene.proposals]
-            if unknown:
-                raise ValueError(f"the scene was prepared with proposals for other objects; objects {unknown} have none")
-        if not scene.has_whole:
-            searched_in_boxes = [e for e in entries if e.id in boxes or scene.proposals is None]
-            # A box with too few points for a crop is searched and found empty, not refused.
-            uncropped = [
-                e.id
-                for e in searched_in_boxes
-                if not crops_of(scene, e.id, boxes.get(e.id))
-                and not (e.id in boxes and all((e.id, tuple(b)) in scene.cropless_boxes for b in boxes[e.id]))
-            ]
-            if uncropped:
-                raise ValueError(f"the scene was prepared without its whole-scene sample; objects {uncropped} have no crop")
+        if scene.request is None:
+            raise ValueError("the scene was not prepared by PoseEstimator.prepare (it has no request)")
+        if request is None:
+            request = scene.request
+        elif request is not scene.request:
+            scene.request.part(request.ids, request.detections, request.max_instances)  # refuses what was not prepared
+        entries, boxes, refine = request.objects, request.boxes, request.refine
         poses, not_found, timings = self.policy.solve(
-            scene, scene_feats, [(e, boxes.get(e.id)) for e in entries], max_instances, min_confidence, refine, should_stop
+            scene, scene_feats, [(e, boxes.get(e.id)) for e in entries], request.max_instances, request.min_confidence, refine, should_stop
         )
-        # The optional stages exist only where they can run: re-centred and fallback crops are cut
-        # for boxed regions, proposal crops for unboxed objects.
+        # The optional stages exist only where they can run: fallback crops are cut for boxed
+        # regions, proposal crops for unboxed objects.
         unboxed = scene.proposals is not None and any(e.id not in boxes for e in entries)
         can_cut = scene.crop_source is not None and any(e.id in boxes for e in entries)
         for stage, runs in (
             ("refine", refine),
-            ("recentre", self.cfg.recentre and can_cut),
             ("fallback", self.cfg.fallback and can_cut),
             ("proposal_crops", unboxed),
             ("look_alikes", timings["look_alikes"] > 0),  # only objects with look-alikes are checked
@@ -304,21 +286,22 @@ class PoseEstimator:
         """The crops object `object_id` takes at most when searched without a box, for
         `instances` wanted (1 where it is searched in the whole-scene sample instead)."""
         pre = self.bundle.preprocess
-        if not (self.cfg.proposals and pre.crop_factor is not None and pre.crop_resolution == "full"):
+        if not (self.cfg.proposals and pre.crop_factor is not None):
             return 1
         return self._proposal_counts(instances)[object_id]
 
     def _proposal_counts(self, instances: int | Mapping[int, int]) -> dict[int, int]:
-        """Each object's proposals for `instances` wanted (see `prepare`)."""
+        """Each object's proposals for `instances` wanted (every object, or per object id: others 1)."""
         if not self.cfg.proposals_per_instance:
             return self.proposal_counts
         wanted = (lambda i: instances) if isinstance(instances, int) else (lambda i: instances.get(i, 1))
         return {i: min(MAX_PROPOSALS, n * max(1, wanted(i))) for i, n in self.proposal_counts.items()}
 
-    def estimate(self, frame: Frame, **kwargs) -> EstimateResult:
-        """prepare + solve for one frame (the network passes through the policy's passes)."""
-        scene = self.prepare(frame, kwargs.get("detections", ()), objects=kwargs.get("objects"), instances=kwargs.get("max_instances", 1))
-        poses, not_found, timings = self.solve(scene, None, **kwargs)
+    def estimate(self, frame: Frame, **kwargs: Any) -> EstimateResult:
+        """request + prepare + solve for one frame (the network passes through the policy's
+        passes); `kwargs` are `request`'s."""
+        scene = self.prepare(frame, self.request(**kwargs))
+        poses, not_found, timings = self.solve(scene)
         timings = {"preprocess": scene.timings_ms["preprocess"], "network": 0.0, **timings}
         for extra in ("queue", "batch_size"):
             timings.pop(extra, None)

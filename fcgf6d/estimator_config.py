@@ -10,9 +10,12 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from fcgf6d.proposals import ProposalConfig
 from fcgf6d.registration import RegistrationConfig
 
-__all__ = ["MAX_PROPOSALS", "EstimatorConfig", "changed_settings", "merge_settings", "parse_estimator_settings"]
+__all__ = ["MAX_PROPOSALS", "RETIRED_SETTINGS", "EstimatorConfig", "changed_settings", "merge_settings", "parse_estimator_settings"]
 
 MAX_PROPOSALS = 16  # an object's proposals at most, however many instances it is asked for
+# Settings earlier versions had, with the value that means what this version does: a manifest (or
+# service setting) that gives that value still loads, any other is refused by name.
+RETIRED_SETTINGS: dict[str, Any] = {"recentre": False, "recentre_min_shift": 0.0, "proposal_recentre": False}
 
 
 class EstimatorConfig(BaseModel):
@@ -54,11 +57,6 @@ class EstimatorConfig(BaseModel):
     # searches of the first overlap the pass of the rest: it pays only with cores to spare
     # (docs/benchmarks.md, "Where a request's time goes").
     crop_passes: int = Field(1, ge=1, le=16)
-    # A second crop of each box centred on its pose (the first is centred on the median of the
-    # box's points); the more confident pose wins.
-    recentre: bool = False
-    # Skip that second crop when the pose's centre is within this many diameters of the first one's.
-    recentre_min_shift: float = Field(0.0, ge=0)
     # A crop whose pose scores below the calibrated threshold is searched again at other centres
     # of its box (`fcgf6d.crops.fallback_centres`); the most confident pose wins.
     fallback: bool = True
@@ -80,9 +78,6 @@ class EstimatorConfig(BaseModel):
     # A later-ranked proposal is searched only when its colour evidence (the sum of clipped
     # log-ratios, `fcgf6d.proposals`) reaches this; the first-ranked one always.
     proposal_min_score: float = -50.0
-    # A proposal whose pose is still below `proposal_stop_confidence` gets one more crop centred
-    # on the posed model (counted in "proposal_crops").
-    proposal_recentre: bool = False
     # Scene exclusion among the objects searched without boxes (`fcgf6d.exclusion`): two chosen
     # poses may not claim more than this share of the smaller one's depth-agreeing surface when
     # one reaches `proposal_exclusion_confidence` (ranking confidence). None: off.
@@ -97,6 +92,19 @@ class EstimatorConfig(BaseModel):
     # correlate with the image by at least this much more; None: poses are reported as found.
     look_alike_margin: float | None = Field(0.1, gt=0, le=2)
     seed: int = 0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _retired(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or not RETIRED_SETTINGS.keys() & data.keys():
+            return data
+        asked = {k: data[k] for k in RETIRED_SETTINGS if k in data and data[k] != RETIRED_SETTINGS[k]}
+        if asked:
+            raise ValueError(
+                f"retired estimator settings {asked}: this version no longer runs them "
+                "(docs/estimator_settings.md, 'Retired'); serve the model with an older release or republish it without them"
+            )
+        return {k: v for k, v in data.items() if k not in RETIRED_SETTINGS}
 
     @model_validator(mode="after")
     def _bands_ordered(self) -> EstimatorConfig:

@@ -5,10 +5,13 @@ from __future__ import annotations
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from fcgf6d.pose_request import PoseRequest
 
 __all__ = [
     "ESTIMATE_STAGES",
@@ -27,8 +30,8 @@ __all__ = [
 
 # The stages an estimate is timed in (ms), in the order they run; the one list the estimator, the
 # service's metrics and response schema, and the benchmarks use. `solve` times SOLVE_STAGES;
-# proposals, proposal_crops, refine, recentre and fallback appear only where they run.
-SOLVE_STAGES = ("proposal_crops", "registration", "refine", "look_alikes", "recentre", "fallback")
+# proposals, proposal_crops, refine, look_alikes and fallback appear only where they run.
+SOLVE_STAGES = ("proposal_crops", "registration", "refine", "look_alikes", "fallback")
 ESTIMATE_STAGES = ("preprocess", "proposals", "network", *SOLVE_STAGES)
 
 
@@ -103,14 +106,12 @@ class PreparedScene:
     full_cloud_mm: (P, 3) float32 every depth pixel back-projected, made on first use by ICP.
     has_whole: False when only the crops were prepared (M = 0): every requested object had one.
     crop_source: (points_mm, colors, pixels) of the full-resolution cloud the crops were cut
-        from, kept when the estimator cuts more crops (`EstimatorConfig.recentre`, `fallback`,
-        proposals).
+        from, kept when the estimator cuts more crops (`EstimatorConfig.fallback`, proposals).
     proposals: a request without detections: {object id: its `fcgf6d.proposals.Proposal`s, best
         first}; `crops` holds each object's first-ranked one. None: the request had detections
         (or the checkpoint does not use crops).
     rgb: (H, W, 3) uint8 the frame's image, for the appearance features.
-    cropless_boxes: (object id, bbox) of the detections whose box held too few points for a
-        crop: their object is searched there and not found, whatever `has_whole` says.
+    request: the `fcgf6d.pose_request.PoseRequest` it was prepared for (`PoseEstimator.prepare`).
     """
 
     points_mm: np.ndarray
@@ -126,7 +127,7 @@ class PreparedScene:
     crop_source: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     proposals: dict[int, list[Any]] | None = None
     rgb: np.ndarray | None = None
-    cropless_boxes: set[tuple[int, tuple[float, ...]]] = field(default_factory=set)
+    request: PoseRequest | None = None
     _observation: Any = None
 
     def observation(self) -> Any:

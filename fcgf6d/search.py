@@ -71,8 +71,6 @@ class ObjectSearch:
         self.spacing_mm = point_spacing_mm(self.obj_points)  # once per object, not once per scored pose
         self.outline = outline  # the outline evidence (0.5-1.5 ms per scored pose) only where it is used
         self.turns = bundle.look_alikes(entry.id) if cfg.look_alike_margin is not None else np.zeros((0, 4, 4))
-        lo, hi = self.obj_points.min(0), self.obj_points.max(0)
-        self.box_centre_mm = 0.5 * (lo + hi)  # where training centred its crops, in model coordinates
         voxel = bundle.preprocess.voxel_mm
         self.tol_mm = cfg.inlier_voxels * voxel
         self.reg_cfg = RegistrationConfig(
@@ -109,10 +107,6 @@ class ObjectSearch:
             scored = [self._score(scene, candidates[i], *self._refined(scene, scored[i].R, scored[i].t), len(pairs)) for i in order]
             self.timings.add("refine", (time.perf_counter() - start) * 1e3)
         return max(scored, key=lambda c: c.confidence)
-
-    def posed_centre(self, pose: PoseResult) -> np.ndarray:
-        """(3,) mm: the centre of the model's bounding box under `pose`, where training centred its crops."""
-        return pose.R @ self.box_centre_mm + pose.t
 
     def support(self, scene: PreparedScene, pose: PoseResult) -> np.ndarray:
         """`fcgf6d.exclusion.support_cells` of `pose` in `scene`: where the posed model agrees

@@ -9,10 +9,8 @@ plans asked for and puts them through the scene network together:
 - a proposal object whose best pose scores below `proposal_stop_confidence` (or that wants more
   instances) asks for the crop of its next-ranked proposal ("proposal_crops"), while that one's
   colour evidence reaches `proposal_min_score`;
-- with `recentre`, a box region's pose asks for a crop of the box centred on the posed model
-  ("recentre"); a doubtful pose (below the calibrated threshold, or none) asks, with `fallback`,
-  for crops of the box at the fallback centres, each re-centred on its pose with `recentre`
-  ("fallback").
+- with `fallback`, a box region whose pose is doubtful (below the calibrated threshold, or none)
+  asks for crops of the box at the fallback centres ("fallback").
 
 The search never runs the network itself: a round's clouds go to `passes` (`fcgf6d.passes`; in
 the service, the engine's device thread) in `crop_passes` consecutive passes, and each object is
@@ -178,7 +176,7 @@ class SearchPolicy:
         refine: bool,
     ) -> tuple[dict[int, list[Region]], dict[str, float]]:
         """Every object's searched regions ({id: regions}: its boxes in order, or its proposals
-        by rank) and the stage timings; `solve` chooses among them (kept for the proposal bench)."""
+        by rank) and the stage timings, which `solve` chooses among (tests read the regions)."""
         request = SearchRequest(scene, max_instances, min_confidence, {}, StageTimes(SOLVE_STAGES), None)
         with self.threads.solving():
             regions = self._search(request, scene_feats, objects, refine)

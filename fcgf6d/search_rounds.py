@@ -19,7 +19,6 @@ from fcgf6d.bundle import ObjectEntry
 from fcgf6d.crops import cut_crop, fallback_centres, in_box_region
 from fcgf6d.frames import Cancelled, Detection, PoseResult, PreparedScene, SceneCrop, StageTimes
 from fcgf6d.passes import PassResult
-from fcgf6d.proposals import proposal_box
 from fcgf6d.search import ObjectSearch, more_confident, pose_result
 
 if TYPE_CHECKING:
@@ -89,35 +88,21 @@ def proposal_plan(policy: SearchPolicy, request: SearchRequest, entry: ObjectEnt
     """The object's later-ranked proposals, one per round, while it is unsettled."""
     regions = request.regions[entry.id]
     stop = policy.cfg.proposal_stop_confidence
-    for rank, proposal in enumerate(proposals):
-        if rank > 0:
-            settled = any(
-                r.best is not None and id(r.best) not in request.excluded and policy.choosing_confidence(request, entry.id, r.best) >= stop
-                for r in regions
-            )
-            if (request.max_instances == 1 and settled) or proposal.score < policy.cfg.proposal_min_score:
-                return  # proposals come best-scored first: the rest have less colour evidence still
-            regions.append(Region(entry, proposal.bbox, None))
-            yield [CropRequest(entry, proposal.bbox, proposal.centre_mm, "proposal_crops", regions[-1])]
-        elif not regions:
-            continue
-        region = regions[-1]
-        if policy.cfg.proposal_recentre and region.best is not None and region.best.confidence < stop:
-            centre = request.searches[entry.id].posed_centre(region.best)
-            bbox = proposal_box(centre, entry.diameter_mm, request.scene.K, request.scene.depth_mm.shape, policy.cfg.proposal.box_radius)
-            yield [CropRequest(entry, bbox, centre, "proposal_crops", region)]
+    for proposal in proposals[1:]:  # the first-ranked one was searched in round 0
+        settled = any(
+            r.best is not None and id(r.best) not in request.excluded and policy.choosing_confidence(request, entry.id, r.best) >= stop
+            for r in regions
+        )
+        if (request.max_instances == 1 and settled) or proposal.score < policy.cfg.proposal_min_score:
+            return  # proposals come best-scored first: the rest have less colour evidence still
+        regions.append(Region(entry, proposal.bbox, None))
+        yield [CropRequest(entry, proposal.bbox, proposal.centre_mm, "proposal_crops", regions[-1])]
 
 
 def box_plan(policy: SearchPolicy, request: SearchRequest, region: Region) -> Plan:
-    """Re-centred and fallback crops of one box region (see the module doc)."""
-    search, scene = request.searches[region.entry.id], request.scene
+    """The fallback crops of one box region whose pose is doubtful (see the module doc)."""
+    scene = request.scene
     assert region.crop is not None and region.bbox is not None and scene.crop_source is not None
-    diameter = region.entry.diameter_mm
-    if policy.cfg.recentre and region.best is not None:
-        centre = search.posed_centre(region.best)
-        crop_centre = region.crop.centre_mm
-        if crop_centre is None or np.linalg.norm(centre - crop_centre) >= policy.cfg.recentre_min_shift * diameter:
-            yield [CropRequest(region.entry, region.bbox, centre, "recentre", region)]
     floor = max(policy.ranking_threshold, request.min_confidence)
     if not policy.cfg.fallback or (region.best is not None and region.best.confidence >= floor):
         return
@@ -127,14 +112,11 @@ def box_plan(policy: SearchPolicy, request: SearchRequest, region: Region) -> Pl
         pixels,
         region.bbox,
         scene.K,
-        diameter,
+        region.entry.diameter_mm,
         policy.cfg.fallback_ray_quantiles,
         policy.cfg.fallback_depth_bands,
     )
-    poses = yield [CropRequest(region.entry, region.bbox, c, "fallback", region) for c in centres]
-    found = [p for p in poses if p is not None]
-    if policy.cfg.recentre and found:
-        yield [CropRequest(region.entry, region.bbox, search.posed_centre(p), "fallback", region) for p in found]
+    yield [CropRequest(region.entry, region.bbox, c, "fallback", region) for c in centres]
 
 
 def run_plans(policy: SearchPolicy, request: SearchRequest, plans: list[Plan]) -> None:
@@ -165,7 +147,7 @@ def search_fresh_crops(policy: SearchPolicy, request: SearchRequest, asks: list[
         start = time.perf_counter()
         rng = np.random.default_rng(policy.cfg.seed)  # the same crop for the same centre, whatever ran before
         det = Detection(ask.entry.id, ask.bbox)
-        crops.append(cut_crop(*request.scene.crop_source, None, det, policy.bundle, rng, centre=ask.centre_mm))
+        crops.append(cut_crop(*request.scene.crop_source, det, policy.bundle, rng, centre=ask.centre_mm))
         request.timings.add(ask.stage, (time.perf_counter() - start) * 1e3)
     cut = {k: c for k, c in enumerate(crops) if c is not None and c.in_box.any()}
     ready = dict(zip(cut, policy.submit_in_passes(request, list(cut.values()))))

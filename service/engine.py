@@ -257,14 +257,16 @@ class Engine:
         cancel = cancel if cancel is not None else threading.Event()
         model = self.require_model()
         objects = resolve_objects(model.bundle, request.objects)
-        detections = resolve_detections(model.bundle, request.detections)
+        # Resolved once (400 for an unknown object, naming the catalogue), then carried as one
+        # PoseRequest through prepare and solve.
+        pose_request = model.estimator.request(
+            objects, resolve_detections(model.bundle, request.detections), request.max_instances, request.min_confidence, request.refine
+        )
         nothing = {"preprocess": 0.0, "network": 0.0, "registration": 0.0}
         if not np.any(request.frame.depth):
             # Nothing measured: every object is "not found"; the network has nothing to look at.
             return EstimateOutcome(model, [], objects, nothing)
-        scene = await self.run_cpu(
-            _unless_cancelled, cancel, model.estimator.prepare, request.frame, detections, objects=objects, instances=request.max_instances
-        )
+        scene = await self.run_cpu(_unless_cancelled, cancel, model.estimator.prepare, request.frame, pose_request)
         if scene.network_points < MIN_SCENE_POINTS:  # e.g. everything beyond max_depth_mm
             return EstimateOutcome(model, [], objects, {**nothing, "preprocess": scene.timings_ms.get("preprocess", 0.0)})
         if not self._running:
@@ -272,17 +274,7 @@ class Engine:
         # The solve sends its clouds to the device thread (self.device) and searches each object
         # as its pass comes back; the model it was prepared with answers, whatever swapped meanwhile.
         poses, not_found, timings = await self.run_cpu(
-            _unless_cancelled,
-            cancel,
-            model.estimator.solve,
-            scene,
-            None,
-            objects=objects,
-            detections=detections,
-            max_instances=request.max_instances,
-            min_confidence=request.min_confidence,
-            refine=request.refine,
-            should_stop=cancel.is_set,
+            _unless_cancelled, cancel, model.estimator.solve, scene, None, pose_request, should_stop=cancel.is_set
         )
         timings = {"preprocess": scene.timings_ms.get("preprocess", 0.0), "network": 0.0, **timings}
         return EstimateOutcome(model, poses, not_found, timings)  # solve sorts both

@@ -157,9 +157,7 @@ async def _answer(state: ServiceState, parts: dict[str, FormPart], cancel: threa
     )
     with engine.reserve(decoded.predicted_mb, decoded.predicted_s):
         outcome = await engine.estimate(decoded, cancel)
-    timings = {"decode": decoded.decode_ms, **outcome.timings_ms}
-    if not decoded.refine:
-        timings.pop("refine", None)
+    timings = {"decode": decoded.decode_ms, **outcome.timings_ms}  # the solve reports only the stages that ran
     timings["total"] = (loop.time() - received) * 1e3  # from the received body: decode included
     response = estimate_response(outcome, decoded.width, decoded.height, timings)
     state.metrics.observe_stages(timings)

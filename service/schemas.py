@@ -78,7 +78,6 @@ class Timings(BaseModel):
     look_alikes: float | None = Field(
         None, description="extension: checking reported poses against their turned look-alikes by colour, for objects that have some"
     )
-    recentre: float | None = Field(None, description="extension: re-centred crops' cut and network pass, when the model recentres")
     fallback: float | None = Field(None, description="extension: fallback crops' cut and network pass, when the model falls back")
     proposals: float | None = Field(None, description="extension: ranking each object's proposals, when the request has no detections")
     proposal_crops: float | None = Field(

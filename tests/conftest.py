@@ -145,7 +145,7 @@ def _memorised_objects(estimator, catalogue, frames, fallback) -> list:
 
     seen: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     for frame in frames:
-        scene = estimator.prepare(Frame(frame.rgb, frame.depth, frame.K, 1.0))
+        scene = estimator.prepare(Frame(frame.rgb, frame.depth, frame.K, 1.0), estimator.request())
         feats = estimator.scene_features([scene])[0].whole.float().cpu().numpy()
         rows, cols = scene.pixels[:, 0], scene.pixels[:, 1]
         for inst in frame.instances:

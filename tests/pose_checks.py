@@ -14,11 +14,12 @@ def solve_boxed_instances(bundle, estimator: PoseEstimator, frame) -> list[tuple
     `frame`, each solved in its ground-truth visible box."""
     instances = [i for i in frame.instances if i.visib_fract >= 0.5]
     detections = [Detection(inst.obj_id, gt_box(np.asarray(inst.mask_visib))) for inst in instances]
-    scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections)
+    request = estimator.request(sorted({d.object_id for d in detections}), detections)
+    scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), request)
     feats = estimator.scene_features([scene])[0]
     results = []
     for inst, det in zip(instances, detections):
-        poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=[det])
+        poses, _, _ = estimator.solve(scene, feats, request.part([inst.obj_id], [det]))
         if not poses:
             results.append((False, None))
             continue

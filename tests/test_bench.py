@@ -175,23 +175,23 @@ def test_latency_bench_times_every_stage(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path: Path) -> None:
-    """`--estimator` lays settings over the checkpoint's: production re-centres its crops, and
-    with `recentre` off no time goes to it; the records say which settings ran."""
+    """`--estimator` lays settings over the checkpoint's: with `fallback` off no time goes to it,
+    and the records say which settings ran; a bad value, or a retired setting asked for, exits 2
+    naming it."""
     args = _tiny_latency_args()
-    p50 = {}
-    for on in (True, False):
-        records = _run_bench("latency.py", *args, "--estimator", f'{{"recentre": {str(on).lower()}}}', out=tmp_path / f"{on}.json")
-        assert all(r["params"]["estimator"] == {"recentre": on} for r in records)
-        p50[on] = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
-    assert p50[True]["recentre_ms_p50"] > 0 and p50[False]["recentre_ms_p50"] == 0
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "bench" / "latency.py"), "--estimator", '{"recentre": 3}'],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and "--estimator" in proc.stderr and "recentre" in proc.stderr, proc.stderr
+    records = _run_bench("latency.py", *args, "--estimator", '{"fallback": false, "ransac_iterations": 50}', out=tmp_path / "off.json")
+    assert all(r["params"]["estimator"] == {"fallback": False, "ransac_iterations": 50} for r in records)
+    p50 = {r["metric"]: r["value"] for r in records if r["metric"].endswith("_ms_p50")}
+    assert p50["fallback_ms_p50"] == 0 and p50["registration_ms_p50"] > 0, p50
+    for bad, named in (('{"fallback": 3}', "fallback"), ('{"recentre": true}', "recentre")):
+        proc = subprocess.run(
+            [sys.executable, str(REPO / "bench" / "latency.py"), "--estimator", bad],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert proc.returncode == 2 and "--estimator" in proc.stderr and named in proc.stderr, proc.stderr
 
 
 @pytest.mark.slow

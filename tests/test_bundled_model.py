@@ -116,7 +116,7 @@ def test_production_finds_boxed_objects_within_a_tenth_of_their_diameter(product
 def test_confident_poses_are_right_and_the_confidence_ranks_them(production, production_results) -> None:
     """A pose at or above the calibrated threshold is right nearly always, and right poses score
     higher than wrong ones on average (when production gets any wrong)."""
-    threshold = production.instance_threshold
+    threshold = production.reported_threshold
     confident = [ok for ok, conf in production_results if conf is not None and conf >= threshold]
     assert len(confident) >= 0.7 * len(production_results), "most right poses clear the threshold"
     assert np.mean(confident) >= MIN_CONFIDENT_RIGHT, (threshold, production_results)
@@ -144,22 +144,24 @@ def test_absent_objects_get_a_confidence_below_the_threshold(bundle, production,
     always: its answer is not an object."""
     absent = [entry.id for entry in bundle.objects.values() if entry.id not in PRESENT]
     assert absent, "the catalogue has objects outside the frames"
-    threshold = production.instance_threshold
+    threshold = production.reported_threshold
     confidences: list[float] = []
     for index, frame in enumerate(absent_frames):
         image = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
         inst = max(frame.instances, key=lambda i: i.visib_fract)
         confused = [Detection(obj_id, gt_box(np.asarray(inst.mask_visib))) for obj_id in absent]
-        scene = production.prepare(image, confused, objects=absent)
+        boxed = production.request(absent, confused)
+        scene = production.prepare(image, boxed)
         feats = production.scene_features([scene])[0]
         for det in confused:
-            poses, _, _ = production.solve(scene, feats, objects=[det.object_id], detections=[det])
+            poses, _, _ = production.solve(scene, feats, boxed.part([det.object_id], [det]))
             confidences += [p.confidence for p in poses] or [0.0]
-        if index < 2:  # the whole-frame search costs a full network pass and V_S-point RANSAC
-            scene = production.prepare(image, [])
+        if index < 2:  # the box-free search costs each object its proposal crops
+            box_free = production.request(absent)
+            scene = production.prepare(image, box_free)
             feats = production.scene_features([scene])[0]
             for obj_id in absent:
-                poses, _, _ = production.solve(scene, feats, objects=[obj_id])
+                poses, _, _ = production.solve(scene, feats, box_free.part([obj_id]))
                 confidences += [p.confidence for p in poses] or [0.0]
     assert len(confidences) == len(absent) * (len(absent_frames) + 2)
     confident = sum(c >= threshold for c in confidences)
@@ -179,7 +181,7 @@ def test_fallback_crops_only_ever_replace_doubtful_poses_with_more_confident_one
     without = PoseEstimator(bundle, EstimatorConfig(fallback=False))
     on = production_results
     off = [r for frame in fresh_frames for r in solve_boxed_instances(bundle, without, frame)]
-    threshold = production.instance_threshold
+    threshold = production.reported_threshold
     assert len(on) == len(off) >= 25
     checked_confident = 0
     for (ok_on, conf_on), (ok_off, conf_off) in zip(on, off):
@@ -192,21 +194,18 @@ def test_fallback_crops_only_ever_replace_doubtful_poses_with_more_confident_one
     assert checked_confident >= 0.7 * len(on)
 
 
-def test_extra_crops_keep_the_full_cloud_and_report_their_stages_only_when_on(bundle, fresh_frames) -> None:
-    """With recentre or fallback the prepared scene keeps the full-resolution cloud for the extra
-    crops, and the timings gain a `recentre` / `fallback` stage for each that is on; with both off
-    neither (the memory and the keys stay out)."""
+def test_fallback_crops_keep_the_full_cloud_and_report_their_stage_only_when_on(bundle, fresh_frames) -> None:
+    """With fallback the prepared scene keeps the full-resolution cloud for the extra crops and
+    the timings have a `fallback` stage; without it neither (the memory and the key stay out)."""
     frame = fresh_frames[0]
     inst = next(i for i in frame.instances if i.visib_fract >= 0.5)
     detections = [Detection(inst.obj_id, gt_box(np.asarray(inst.mask_visib)))]
-    for recentre, fallback in ((True, False), (False, True), (False, False)):
-        estimator = PoseEstimator(bundle, EstimatorConfig(recentre=recentre, fallback=fallback))
-        scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), detections, objects=[inst.obj_id])
-        assert (scene.crop_source is not None) == (recentre or fallback)
-        _, _, timings = estimator.solve(scene, estimator.scene_features([scene])[0], objects=[inst.obj_id], detections=detections)
-        assert ("recentre" in timings) == recentre and ("fallback" in timings) == fallback, timings
-        if recentre:
-            assert timings["recentre"] > 0.0
+    for fallback in (True, False):
+        estimator = PoseEstimator(bundle, EstimatorConfig(fallback=fallback))
+        scene = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), estimator.request([inst.obj_id], detections))
+        assert (scene.crop_source is not None) == fallback
+        _, _, timings = estimator.solve(scene, estimator.scene_features([scene])[0])
+        assert ("fallback" in timings) == fallback, timings
 
 
 @pytest.mark.slow
@@ -316,9 +315,9 @@ def test_the_device_thread_and_the_search_pool_change_no_answer(bundle, fresh_fr
         for objects, detections in ((sorted({d.object_id for d in boxes}), boxes), ([1, 5, 8, 9], [])):
             answers = []
             for estimator, precomputed in ((serial, True), (overlapped, False)):
-                scene = estimator.prepare(rgbd, detections, objects=objects)
+                scene = estimator.prepare(rgbd, estimator.request(objects, detections))
                 feats = estimator.scene_features([scene])[0] if precomputed else None
-                poses, not_found, timings = estimator.solve(scene, feats, objects=objects, detections=detections)
+                poses, not_found, timings = estimator.solve(scene, feats)
                 answers.append((poses, not_found))
             (one, missed), (other, missed_too) = answers
             assert [(p.object_id, p.instance) for p in one] == [(p.object_id, p.instance) for p in other] and missed == missed_too

@@ -50,7 +50,7 @@ def test_samples_hold_every_feature_while_the_service_computes_only_its_models(p
 
 
 def test_decoy_boxes_score_below_the_threshold_and_true_boxes_above(production, boxed_samples) -> None:
-    threshold = production.instance_threshold
+    threshold = production.reported_threshold
     scores = production.confidence_model.predict(np.array([s.features for s in boxed_samples]))
     decoys = [p for s, p in zip(boxed_samples, scores) if s.kind in ("confused_box", "clutter_box") and not s.right]
     right = [p for s, p in zip(boxed_samples, scores) if s.kind == "true_box" and s.right]

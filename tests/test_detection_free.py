@@ -54,8 +54,8 @@ def test_frames_without_detections_get_most_objects_within_a_tenth_of_their_diam
         visible = {i["obj_id"] for i in frame.instances if i["visib_fract"] >= 0.5}
         answer = _estimate(server, frame)  # all objects, no detections
         assert answer["timings_ms"]["proposals"] > 0
-        # Boxes only are re-centred or fall back: a request without any has no such stage.
-        assert "fallback" not in answer["timings_ms"] and "recentre" not in answer["timings_ms"], answer["timings_ms"]
+        # Boxes only fall back: a request without any has no such stage.
+        assert "fallback" not in answer["timings_ms"], answer["timings_ms"]
         matched = compare_poses_to_ground_truth(answer["poses"], frame, lmo_catalogue)
         right = {m["object_id"] for m in matched if m["success"]}
         right_visible += len(right & visible)

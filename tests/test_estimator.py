@@ -114,8 +114,8 @@ def test_several_instances_are_all_found(scene) -> None:
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(0))
     estimator = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=3000))
-    prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
-    poses, not_found, timings = estimator.solve(prepared, oracle(prepared), objects=[twice], max_instances=3)
+    prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), estimator.request([twice], max_instances=3))
+    poses, not_found, timings = estimator.solve(prepared, oracle(prepared))
     assert not_found == []
     assert [p.instance for p in poses] == [0, 1], "exactly the two instances, the third search stops"
     errors = _errors(poses, frame, bundle, twice)
@@ -130,10 +130,11 @@ def test_detection_box_restricts_the_search_to_one_instance(scene) -> None:
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(1))
     estimator = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=3000))
-    prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
     target = max((i for i in frame.instances if i.obj_id == twice), key=lambda i: i.visib_fract)
     x, y, w, h = target.bbox_visib
-    poses, _, _ = estimator.solve(prepared, oracle(prepared), objects=[twice], detections=[Detection(twice, (x, y, w, h))], max_instances=2)
+    request = estimator.request([twice], [Detection(twice, (x, y, w, h))], max_instances=2)
+    prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), request)
+    poses, _, _ = estimator.solve(prepared, oracle(prepared))
     assert len(poses) == 1
     assert np.linalg.norm(poses[0].t - np.asarray(target.t_m2c)) < 0.1 * bundle.objects[twice].diameter_mm
 
@@ -142,14 +143,14 @@ def test_object_not_in_view_gets_a_low_confidence(scene) -> None:
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(2))
     estimator = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=3000))
-    prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
+    prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), estimator.request())
     feats = oracle(prepared, hide={twice})  # the object's points look like clutter now
-    poses, not_found, _ = estimator.solve(prepared, feats, objects=[twice])
-    assert not_found == [twice] or poses[0].confidence < estimator.instance_threshold
+    poses, not_found, _ = estimator.solve(prepared, feats, estimator.request([twice]))
+    assert not_found == [twice] or poses[0].confidence < estimator.reported_threshold
     # A present object in the same frame is still found with a high confidence.
     present = next(i.obj_id for i in frame.instances if i.obj_id != twice and i.visib_fract > 0.5)
-    poses, _, _ = estimator.solve(prepared, feats, objects=[present])
-    assert poses and poses[0].confidence > estimator.instance_threshold
+    poses, _, _ = estimator.solve(prepared, feats, estimator.request([present]))
+    assert poses and poses[0].confidence > estimator.reported_threshold
 
 
 @pytest.mark.slow
@@ -160,11 +161,11 @@ def test_verifying_several_hypotheses_never_lowers_the_confidence(scene) -> None
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(4))
     one = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=3000))
     several = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=3000, hypotheses=8))
-    prepared = one.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
-    feats = oracle(prepared)
     ids = sorted({i.obj_id for i in frame.instances if i.visib_fract > 0.3})
-    single, _, _ = one.solve(prepared, feats, objects=ids)
-    verified, _, _ = several.solve(prepared, feats, objects=ids)
+    prepared = one.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), one.request(ids))
+    feats = oracle(prepared)
+    single, _, _ = one.solve(prepared, feats)
+    verified, _, _ = several.solve(prepared, feats)
     assert [p.object_id for p in verified] == [p.object_id for p in single]
     for a, b in zip(single, verified):
         assert b.confidence >= a.confidence - 1e-9, (a.object_id, a.confidence, b.confidence)
@@ -181,11 +182,12 @@ def test_objects_solved_in_threads_give_the_serial_answer(scene) -> None:
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
     serial = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=2000, hypotheses=4))
     threaded = PoseEstimator(bundle, EstimatorConfig(ransac_iterations=2000, hypotheses=4, solve_threads=3))
-    prepared = serial.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
-    feats = oracle(prepared, hide={catalogue[0].id})  # one object reads as absent
     ids = [obj.id for obj in catalogue]
-    expected = serial.solve(prepared, feats, objects=ids, max_instances=2, min_confidence=0.3, refine=True)
-    got = threaded.solve(prepared, feats, objects=ids, max_instances=2, min_confidence=0.3, refine=True)
+    request = serial.request(ids, max_instances=2, min_confidence=0.3, refine=True)
+    prepared = serial.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), request)
+    feats = oracle(prepared, hide={catalogue[0].id})  # one object reads as absent
+    expected = serial.solve(prepared, feats)
+    got = threaded.solve(prepared, feats)
     assert len(expected[0]) >= 3
     assert [(p.object_id, p.instance) for p in got[0]] == [(p.object_id, p.instance) for p in expected[0]]
     for a, b in zip(expected[0], got[0]):
@@ -201,14 +203,24 @@ def test_unknown_object_and_bad_arguments_raise(scene) -> None:
     frame, catalogue, _ = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(3))
     estimator = PoseEstimator(bundle)
-    prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0))
+    first = catalogue[0].id
+    prepared = estimator.prepare(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), estimator.request([first]))
     feats = oracle(prepared)
     with pytest.raises(KeyError, match="unknown object id 42"):
-        estimator.solve(prepared, feats, objects=[42])
+        estimator.request([42])
+    with pytest.raises(KeyError, match="unknown object id 42"):
+        estimator.request([first], [Detection(42, (0.0, 0.0, 10.0, 10.0))])
     with pytest.raises(ValueError, match="max_instances"):
-        estimator.solve(prepared, feats, max_instances=0)
+        estimator.request(max_instances=0)
+    with pytest.raises(ValueError, match="min_confidence"):
+        estimator.request(min_confidence=1.5)
     with pytest.raises(ValueError, match="rows"):
         estimator.solve(prepared, feats[:10])
+    # A request the scene was not prepared for: another object, or a box it was not cut for.
+    with pytest.raises(ValueError, match="not part of the prepared request"):
+        estimator.solve(prepared, feats, estimator.request([catalogue[1].id]))
+    with pytest.raises(ValueError, match="were not prepared"):
+        estimator.solve(prepared, feats, estimator.request([first], [Detection(first, (0.0, 0.0, 10.0, 10.0))]))
 
 
 def _box_of_most_visible(frame, obj_id: int) -> Detection:
@@ -217,26 +229,25 @@ def _box_of_most_visible(frame, obj_id: int) -> Detection:
     return Detection(obj_id, tuple(float(v) for v in target.bbox_visib))
 
 
-def _crop_bundle(bundle: ModelBundle, resolution: str) -> ModelBundle:
+def _crop_bundle(bundle: ModelBundle) -> ModelBundle:
     import dataclasses
 
-    pre = bundle.preprocess.model_copy(update={"crop_factor": 0.75, "crop_resolution": resolution})
+    pre = bundle.preprocess.model_copy(update={"crop_factor": 0.75})
     return dataclasses.replace(bundle, preprocess=pre)
 
 
 def test_detection_crops_are_voxelised_from_the_full_resolution_cloud(scene) -> None:
     """A crop holds every occupied voxel of its sphere, as training crops do, not the ~1/10 of
-    them that survive the frame's V_S sample; "sampled" (older checkpoints) keeps the sample."""
+    them that survive the frame's V_S sample."""
     from fcgf6d.geometry import backproject, fill_depth_holes, voxelize
 
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(5))
     det = _box_of_most_visible(frame, twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
-    full = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000))
-    sampled = PoseEstimator(_crop_bundle(bundle, "sampled"), EstimatorConfig(ransac_iterations=3000))
-    scene_full, scene_sampled = full.prepare(rgbd, [det], objects=[twice]), sampled.prepare(rgbd, [det], objects=[twice])
-    (crop,), (crop_s,) = scene_full.crops, scene_sampled.crops
+    full = PoseEstimator(_crop_bundle(bundle), EstimatorConfig(ransac_iterations=3000))
+    scene_full = full.prepare(rgbd, full.request([twice], [det]))
+    (crop,) = scene_full.crops
     q = bundle.preprocess.voxel_mm
 
     # Independently: the full-resolution points of the sphere around the box points' median.
@@ -247,16 +258,17 @@ def test_detection_crops_are_voxelised_from_the_full_resolution_cloud(scene) -> 
     assert len(crop.points_mm) == len(voxelize(sphere, q).representative) < bundle.preprocess.scene_points
     assert np.array_equal(crop.coords, np.floor(crop.points_mm / q).astype(np.int32))
     assert len(np.unique(crop.coords, axis=0)) == len(crop.coords)
-    assert len(crop.points_mm) > 4 * len(crop_s.points_mm), (len(crop.points_mm), len(crop_s.points_mm))
-    # The sampled crop is a subset of the frame's sample.
-    sample = {tuple(p) for p in scene_sampled.points_mm.tolist()}
-    assert all(tuple(p) in sample for p in crop_s.points_mm.tolist())
+    # The frame's own sample (an unboxed object asked for, searched in it) holds far fewer of the sphere's voxels.
+    sampler = PoseEstimator(_crop_bundle(bundle), EstimatorConfig(ransac_iterations=3000, proposals=False))
+    whole = sampler.prepare(rgbd, sampler.request(None, [det]))
+    in_sphere = ((whole.points_mm - centre) ** 2).sum(1) <= radius**2
+    assert whole.has_whole and 0 < 4 * in_sphere.sum() < len(crop.points_mm), (len(crop.points_mm), in_sphere.sum())
 
     # The network input per crop follows the crop; the pose is found inside the full crop.
     feats = full.scene_features([scene_full])[0]
     assert [len(f) for f in feats.crops] == [len(crop.points_mm)]
     feats.crops = [oracle(crop)]
-    poses, _, _ = full.solve(scene_full, feats, objects=[twice], detections=[det])
+    poses, _, _ = full.solve(scene_full, feats)
     assert len(poses) == 1
     assert _errors(poses, frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
 
@@ -271,17 +283,17 @@ def test_a_frame_whose_objects_all_have_crops_sends_only_the_crops_through_the_n
     other = next(i for i in sorted(bundle.objects) if i != twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     # Without proposals (the whole-scene sample is the search region of unboxed objects).
-    estimator = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000, proposals=False))
+    estimator = PoseEstimator(_crop_bundle(bundle), EstimatorConfig(ransac_iterations=3000, proposals=False))
 
-    both = estimator.prepare(rgbd, [det])
-    crops_only = estimator.prepare(rgbd, [det], objects=[bundle.objects[twice].name])
+    both = estimator.prepare(rgbd, estimator.request(None, [det]))
+    crops_only = estimator.prepare(rgbd, estimator.request([bundle.objects[twice].name], [det]))
     assert both.has_whole and len(both.points_mm) > 1000
     assert not crops_only.has_whole and crops_only.points_mm.shape == (0, 3) and crops_only.coords.shape == (0, 3)
     (crop,), (crop_alone,) = both.crops, crops_only.crops
     assert np.array_equal(crop.points_mm, crop_alone.points_mm) and np.array_equal(crop.coords, crop_alone.coords)
     assert crops_only.network_points == len(crop.points_mm) < both.network_points
     # An object without a box still needs the whole scene.
-    assert estimator.prepare(rgbd, [det], objects=[twice, other]).has_whole
+    assert estimator.prepare(rgbd, estimator.request([twice, other], [det])).has_whole
 
     feats_both = estimator.scene_features([both])[0]
     feats_alone = estimator.scene_features([crops_only, both])[0]  # batched with another frame
@@ -289,10 +301,12 @@ def test_a_frame_whose_objects_all_have_crops_sends_only_the_crops_through_the_n
     torch.testing.assert_close(feats_alone.crops[0], feats_both.crops[0], atol=1e-5, rtol=1e-4)
 
     feats_alone.crops = [oracle(crop_alone)]
-    poses, _, _ = estimator.solve(crops_only, feats_alone, objects=[twice], detections=[det])
+    poses, _, _ = estimator.solve(crops_only, feats_alone)
     assert len(poses) == 1 and _errors(poses, frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
-    with pytest.raises(ValueError, match=rf"objects \[{other}\] have no crop"):
-        estimator.solve(crops_only, feats_alone, objects=[twice, other], detections=[det])
+    with pytest.raises(ValueError, match=rf"objects \[{other}\] are not part of the prepared request"):
+        estimator.solve(crops_only, feats_alone, estimator.request([twice, other], [det]))
+    with pytest.raises(ValueError, match=rf"objects \[{twice}\] were prepared with boxes"):
+        estimator.solve(crops_only, feats_alone, estimator.request([twice]))
 
 
 def test_objects_without_a_box_are_searched_around_their_proposals(scene) -> None:
@@ -303,13 +317,13 @@ def test_objects_without_a_box_are_searched_around_their_proposals(scene) -> Non
     det = _box_of_most_visible(frame, twice)
     other = next(i.obj_id for i in sorted(frame.instances, key=lambda i: -i.visib_fract) if i.obj_id != twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
-    estimator = _OracleCrops(_crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000), oracle)
-    mixed = estimator.prepare(rgbd, [det], objects=[twice, other])
+    estimator = _OracleCrops(_crop_bundle(bundle), EstimatorConfig(ransac_iterations=3000), oracle)
+    mixed = estimator.prepare(rgbd, estimator.request([twice, other], [det]))
     assert not mixed.has_whole and mixed.proposals is not None and set(mixed.proposals) == {other}
     assert [c.object_id for c in mixed.crops] == [twice, other]  # the box crop first, then the best proposal
     assert mixed.crops[0].bbox == det.bbox
     feats = SceneFeatures(whole=torch.zeros((0, FEATURE_DIM)), crops=[oracle(c) for c in mixed.crops])
-    poses, not_found, timings = estimator.solve(mixed, feats, objects=[twice, other], detections=[det])
+    poses, not_found, timings = estimator.solve(mixed, feats)
     assert "proposals" in timings and "proposal_crops" in timings
     found = {p.object_id: p for p in poses}
     assert twice in found and _errors([found[twice]], frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
@@ -318,7 +332,7 @@ def test_objects_without_a_box_are_searched_around_their_proposals(scene) -> Non
 
 class _OracleCrops(PoseEstimator):
     """The estimator with the oracle in place of the scene network for the crops it cuts itself
-    (re-centred and fallback crops), as the tests above put it in place for the first pass."""
+    (fallback and proposal crops), as the tests above put it in place for the first pass."""
 
     def __init__(self, bundle: ModelBundle, cfg: EstimatorConfig, oracle) -> None:
         super().__init__(bundle, cfg)
@@ -334,7 +348,7 @@ def test_a_doubtful_crop_falls_back_to_crops_at_other_centres(scene) -> None:
     it, their cut and network pass timed as `fallback`. A confident first pose is left alone."""
     frame, catalogue, twice = scene
     bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(6))
-    bundle = _crop_bundle(bundle, "full")
+    bundle = _crop_bundle(bundle)
     det = _box_of_most_visible(frame, twice)
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     diameter = bundle.objects[twice].diameter_mm
@@ -343,17 +357,17 @@ def test_a_doubtful_crop_falls_back_to_crops_at_other_centres(scene) -> None:
         estimator = _OracleCrops(
             bundle, EstimatorConfig(ransac_iterations=3000, matching_top_k=1, hypotheses=1, sampling="uniform", fallback=fallback), oracle
         )
-        prepared = estimator.prepare(rgbd, [det], objects=[twice])
+        prepared = estimator.prepare(rgbd, estimator.request([twice], [det]))
         assert (prepared.crop_source is not None) == fallback
         for first_pass in ("random", "oracle"):
             feats = estimator.scene_features([prepared])[0]  # the oracle, through _cloud_features
             if first_pass == "random":
                 noise = np.random.default_rng(7).normal(size=(len(prepared.crops[0].points_mm), FEATURE_DIM))
                 feats.crops = [torch.from_numpy((noise / np.sqrt(FEATURE_DIM)).astype(np.float32))]
-            poses, _, timings = estimator.solve(prepared, feats, objects=[twice], detections=[det])
+            poses, _, timings = estimator.solve(prepared, feats)
             assert ("fallback" in timings) == fallback, timings
             answers[fallback, first_pass] = (poses[0] if poses else None, timings.get("fallback"))
-    threshold = PoseEstimator(bundle).instance_threshold
+    threshold = PoseEstimator(bundle).reported_threshold
     wrong, _ = answers[False, "random"]
     assert wrong is None or (wrong.confidence < threshold and _errors([wrong], frame, bundle, twice)[0] > 0.1 * diameter)
     rescued, fallback_ms = answers[True, "random"]
@@ -401,8 +415,8 @@ def test_each_round_of_extra_crops_goes_through_in_crop_passes(scene, crop_passe
         proposal_stop_confidence=1.0,
         crop_passes=crop_passes,
     )
-    estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
-    prepared = estimator.prepare(rgbd, [det], objects=[twice, other])
+    estimator = _OracleCrops(_crop_bundle(bundle), cfg, oracle)
+    prepared = estimator.prepare(rgbd, estimator.request([twice, other], [det]))
     assert len(prepared.proposals[other]) == 2
     noise = np.random.default_rng(9).normal(size=(len(prepared.crops[0].points_mm), FEATURE_DIM))
     feats = SceneFeatures(
@@ -410,7 +424,7 @@ def test_each_round_of_extra_crops_goes_through_in_crop_passes(scene, crop_passe
         crops=[torch.from_numpy((noise / np.sqrt(FEATURE_DIM)).astype(np.float32)), oracle(prepared.crops[1])],
     )
     passes = _count_policy_passes(estimator)
-    _, _, timings = estimator.solve(prepared, feats, objects=[twice, other], detections=[det])
+    _, _, timings = estimator.solve(prepared, feats)
     fallback_crops = len(cfg.fallback_ray_quantiles) + len(cfg.fallback_depth_bands)
     assert 1 <= len(passes) <= crop_passes, passes  # fallback and the next proposal, in one round
     assert sorted(i for p in passes for i in p) == sorted([twice] * fallback_crops + [other]), passes
@@ -423,8 +437,8 @@ def _unsettled_box_free_search(bundle, oracle, rgbd: Frame, asked: list[int], **
     cfg = EstimatorConfig(
         ransac_iterations=1000, proposals_per_object=2, proposals_per_neutral_object=2, proposal_stop_confidence=1.0, **settings
     )
-    estimator = _OracleCrops(_crop_bundle(bundle, "full"), cfg, oracle)
-    prepared = estimator.prepare(rgbd, [], objects=asked)
+    estimator = _OracleCrops(_crop_bundle(bundle), cfg, oracle)
+    prepared = estimator.prepare(rgbd, estimator.request(asked))
     feats = estimator.scene_features([prepared])[0]
     calls = _count_policy_passes(estimator)
     regions, _ = estimator.policy.search(prepared, feats, [(bundle.objects[i], None) for i in asked], 1, 0.0, False)
@@ -447,26 +461,6 @@ def test_later_proposals_need_colour_evidence(scene) -> None:
             assert all(n == 1 for n in searched.values()), searched
     with_second = sum(1 for oid in asked if len(prepared.proposals[oid]) > 1)
     assert passes[-1e9] == with_second > 0 and passes[1e9] == 0, passes
-
-
-def test_proposal_recentre_adds_one_crop_per_doubtful_proposal_and_never_lowers_a_best_pose(scene) -> None:
-    """With `proposal_recentre`, each searched proposal whose pose stays below the stop
-    confidence gets one more crop centred on the posed model: twice the crops here (nothing
-    settles at 1.0), and each object's best confidence is at least what it was without."""
-    frame, catalogue, _ = scene
-    bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(11))
-    rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
-    asked = sorted({i.obj_id for i in frame.instances})
-    crops: dict[bool, int] = {}
-    best: dict[bool, dict[int, float]] = {}
-    for recentre in (False, True):
-        _, regions, calls = _unsettled_box_free_search(bundle, oracle, rgbd, asked, proposal_min_score=-1e9, proposal_recentre=recentre)
-        crops[recentre] = sum(len(objects) for objects in calls)
-        best[recentre] = {oid: max((r.best.confidence for r in rs if r.best is not None), default=0.0) for oid, rs in regions.items()}
-        searched = sum(1 for rs in regions.values() for r in rs if r.best is not None)
-    # Every searched proposal with a pose (rank 0 included) asked for one re-centred crop.
-    assert crops[True] == crops[False] + searched, crops
-    assert all(best[True][oid] >= best[False][oid] for oid in asked), best
 
 
 def test_a_callers_nested_setting_keeps_the_checkpoints_other_tuned_fields(scene) -> None:
@@ -498,12 +492,10 @@ def test_scene_exclusion_keeps_a_second_object_off_a_surface_that_a_first_one_ex
     for share in (None, 0.3):
         bundle, oracle = _oracle(frame, catalogue, np.random.default_rng(12))  # the same features both times
         bundle.objects[twin] = dataclasses.replace(bundle.objects[target], id=twin, name="twin")
-        estimator = _OracleCrops(
-            _crop_bundle(bundle, "full"), EstimatorConfig(ransac_iterations=3000, proposal_exclusion_share=share), oracle
-        )
-        prepared = estimator.prepare(rgbd, [], objects=[target, twin])
+        estimator = _OracleCrops(_crop_bundle(bundle), EstimatorConfig(ransac_iterations=3000, proposal_exclusion_share=share), oracle)
+        prepared = estimator.prepare(rgbd, estimator.request([target, twin]))
         feats = estimator.scene_features([prepared])[0]
-        poses, not_found, _ = estimator.solve(prepared, feats, objects=[target, twin], detections=[])
+        poses, not_found, _ = estimator.solve(prepared, feats)
         answers[share] = ({p.object_id: p for p in poses}, not_found)
     diameter = bundle.objects[target].diameter_mm
     (alone, _), (excluded, not_found) = answers[None], answers[0.3]
@@ -522,12 +514,12 @@ def test_proposals_per_instance_gives_an_object_asked_for_more_instances_more_pr
     rgbd = Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0)
     asked = sorted({i.obj_id for i in frame.instances})
     settings = dict(proposals_per_object=2, proposals_per_neutral_object=2)
-    plain = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(**settings, proposals_per_instance=False))
-    scaled = PoseEstimator(_crop_bundle(bundle, "full"), EstimatorConfig(**settings, proposals_per_instance=True))
-    one = scaled.prepare(rgbd, [], objects=asked)
-    unscaled = plain.prepare(rgbd, [], objects=asked, instances=3)
-    per_object = scaled.prepare(rgbd, [], objects=asked, instances={twice: 3})
-    everyone = scaled.prepare(rgbd, [], objects=asked, instances=2)
+    plain = PoseEstimator(_crop_bundle(bundle), EstimatorConfig(**settings, proposals_per_instance=False))
+    scaled = PoseEstimator(_crop_bundle(bundle), EstimatorConfig(**settings, proposals_per_instance=True))
+    one = scaled.prepare(rgbd, scaled.request(asked))
+    unscaled = plain.prepare(rgbd, plain.request(asked, max_instances=3))
+    per_object = scaled.prepare(rgbd, scaled.request(asked, instances={twice: 3}))
+    everyone = scaled.prepare(rgbd, scaled.request(asked, max_instances=2))
     counts = {oid: len(p) for oid, p in one.proposals.items()}
     assert set(counts.values()) == {2}
     assert {oid: len(p) for oid, p in unscaled.proposals.items()} == counts

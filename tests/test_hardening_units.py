@@ -111,7 +111,7 @@ def test_solve_stops_when_asked(service_server, rendered_frames, monkeypatch):
 
     estimator = service_server.engine.model.estimator
     frame = rendered_frames[0]
-    scene = estimator.prepare(Frame(frame.rgb, frame.depth, frame.K, 1.0))
+    scene = estimator.prepare(Frame(frame.rgb, frame.depth, frame.K, 1.0), estimator.request())
     feats = estimator.scene_features([scene])[0]
     calls: list[int] = []
     searched: set[int] = set()
@@ -127,11 +127,11 @@ def test_solve_stops_when_asked(service_server, rendered_frames, monkeypatch):
 
     monkeypatch.setattr(ObjectSearch, "best", spied)
     with pytest.raises(Cancelled):
-        estimator.solve(scene, feats, objects=None, should_stop=stop_after_two)
+        estimator.solve(scene, feats, should_stop=stop_after_two)
     # Checked before each object (in the search threads at once): once it said stop, no other
     # object was searched.
     assert len(calls) >= 3 and len(searched) == 2, (len(calls), searched)
-    poses, not_found, _ = estimator.solve(scene, feats, objects=[1], should_stop=lambda: False)
+    poses, not_found, _ = estimator.solve(scene, feats, estimator.request([1]), should_stop=lambda: False)
     assert len(poses) + len(not_found) == 1
 
 

@@ -31,10 +31,10 @@ GRID = 8
 def conv_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Run a test on both submanifold execution paths (small chunks to exercise chunking)."""
     if request.param == "chunked":
-        monkeypatch.setattr(functional, "DENSE_MAX_SITES", 0)
         monkeypatch.setattr(functional, "DENSE_MAX_COLUMNS", 0)
         monkeypatch.setattr(kernel_map, "PAIRS_PER_CHUNK", 200)
     else:
+        monkeypatch.setattr(functional, "DENSE_MAX_COLUMNS", 1 << 30)
         monkeypatch.setattr(functional, "DENSE_BLOCK_ELEMENTS", 2000)
     return request.param
 

@@ -120,7 +120,8 @@ def _boxed_poses(estimator: PoseEstimator, scene: Any, feats: Any, det: Detectio
 
     if not scene.has_whole and not crops_of(scene, det.object_id, [det.bbox]):
         return []
-    poses, _, _ = estimator.solve(scene, feats, objects=[det.object_id], detections=[det])
+    assert scene.request is not None
+    poses, _, _ = estimator.solve(scene, feats, scene.request.part([det.object_id], [det]))
     return poses
 
 
@@ -174,7 +175,7 @@ def collect_samples(
         requests = [(k, d) for k, d in _frame_boxes(sample, bundle, rng, min_visib) if k in kinds]
         if requests:
             dets = [d for _, d in requests]
-            scene = estimator.prepare(frame, dets, objects=sorted({d.object_id for d in dets}))
+            scene = estimator.prepare(frame, estimator.request(sorted({d.object_id for d in dets}), dets))
             feats = estimator.scene_features([scene])[0]
             for kind, det in requests:
                 poses = _boxed_poses(estimator, scene, feats, det)
@@ -257,7 +258,7 @@ def real_negative_report(
             dets = [Detection(obj, box) for box in kind_boxes for obj in ids]
             if not dets:
                 continue
-            scene = estimator.prepare(frame, dets, objects=ids)
+            scene = estimator.prepare(frame, estimator.request(ids, dets))
             feats = estimator.scene_features([scene])[0]
             for det in dets:
                 scores[kind].append(max((p.confidence for p in _boxed_poses(estimator, scene, feats, det)), default=0.0))

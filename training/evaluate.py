@@ -115,9 +115,10 @@ def evaluate_bundle(
         boxes = [gt_box(inst.mask_visib) if prior == "gt" else None for inst in instances]
         start = time.perf_counter()
         counts = Counter(i.obj_id for i in instances)  # each object is solved for its instance count
-        scene = estimator.prepare(
-            frame, [Detection(i.obj_id, b) for i, b in zip(instances, boxes) if b], objects=[i.obj_id for i in instances], instances=counts
+        request = estimator.request(
+            [i.obj_id for i in instances], [Detection(i.obj_id, b) for i, b in zip(instances, boxes) if b], refine=refine, instances=counts
         )
+        scene = estimator.prepare(frame, request)
         feats = estimator.scene_features([scene])[0]
         shared_ms = (time.perf_counter() - start) * 1e3
         crops = {(c.object_id, c.bbox): (c.points_mm, c.pixels, f) for c, f in zip(scene.crops, feats.crops)}
@@ -128,7 +129,7 @@ def evaluate_bundle(
             for obj_id in sorted({i.obj_id for i in instances}):
                 mine = [k for k, i in enumerate(instances) if i.obj_id == obj_id]
                 start = time.perf_counter()
-                found, _, _ = estimator.solve(scene, feats, objects=[obj_id], max_instances=len(mine), refine=refine)
+                found, _, _ = estimator.solve(scene, feats, request.part([obj_id], max_instances=len(mine)))
                 per_instance_ms = (time.perf_counter() - start) * 1e3 / len(mine)
                 free = list(mine)
                 for estimate in found:
@@ -142,7 +143,7 @@ def evaluate_bundle(
             detections = [Detection(inst.obj_id, box)] if box else []
             if prior == "gt":
                 start = time.perf_counter()
-                poses, _, _ = estimator.solve(scene, feats, objects=[inst.obj_id], detections=detections, refine=refine)
+                poses, _, _ = estimator.solve(scene, feats, request.part([inst.obj_id], detections))
                 solve_ms = (time.perf_counter() - start) * 1e3
             else:
                 poses = [box_free[k]["pose"]] if box_free[k]["pose"] is not None else []

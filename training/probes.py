@@ -39,7 +39,7 @@ def choose_probes(bundle: ModelBundle, catalogue: list[ObjectModel], count: int 
     tuned = bundle.manifest.get("estimator") or {}
     first = PoseEstimator(bundle)
     again = PoseEstimator(bundle, EstimatorConfig.model_validate({**tuned, "seed": first.cfg.seed + 1}))
-    threshold = first.instance_threshold
+    threshold = first.reported_threshold
     points = {e.id: e.points_mm.cpu().numpy().astype(np.float64) for e in bundle.objects.values()}
     cfg = SynthConfig.model_validate({"frames_per_scene": 1})
     probes: list[Probe] = []

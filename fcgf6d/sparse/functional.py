@@ -37,18 +37,16 @@ from torch import Tensor
 
 from fcgf6d.sparse.kernel_map import DownsampleMap, KernelMap
 
-# Dense-table path when there are at most this many sites. Off by default: even at the
-# deepest MinkUNet level (~100 sites) the dense path's wasted products (absent neighbours, ~40 %
-# of a surface's kernel) cost more than the per-offset calls of the other path.
-DENSE_MAX_SITES = 0
-# ... or when K * C_in is at most this (the first conv: 125 offsets x 3 channels).
+# Dense-table path when K * C_in is at most this (the first conv: 125 offsets x 3 channels). Not
+# by site count: even at the deepest MinkUNet level (~100 sites) the dense path's wasted products
+# (absent neighbours, ~40 % of a surface's kernel) cost more than the per-offset calls of the other.
 DENSE_MAX_COLUMNS = 512
 # Elements of one gathered block of the dense path (32 MB of float32).
 DENSE_BLOCK_ELEMENTS = 1 << 23
 
 
 def _use_dense(kmap: KernelMap, in_channels: int) -> bool:
-    return kmap.n <= DENSE_MAX_SITES or kmap.kernel_volume * in_channels <= DENSE_MAX_COLUMNS
+    return kmap.kernel_volume * in_channels <= DENSE_MAX_COLUMNS
 
 
 def _pad_row(x: Tensor) -> Tensor:
