@@ -70,7 +70,6 @@ class ObjectSearch:
         self.obj_colors = entry.colors.cpu().numpy().astype(np.float64)
         self.spacing_mm = point_spacing_mm(self.obj_points)  # once per object, not once per scored pose
         self.outline = outline  # the outline evidence (0.5-1.5 ms per scored pose) only where it is used
-        self.turns = bundle.look_alikes(entry.id) if cfg.look_alike_margin is not None else np.zeros((0, 4, 4))
         voxel = bundle.preprocess.voxel_mm
         self.tol_mm = cfg.inlier_voxels * voxel
         self.reg_cfg = RegistrationConfig(
@@ -151,14 +150,17 @@ class ObjectSearch:
         """`pose`, or the turned look-alike of it that the image's colours say is right
         (`fcgf6d.look_alikes.resolve_by_colour`), ICP-polished with refine and rescored: the
         registration's inlier statistics are kept, the pose's own evidence is computed anew."""
-        if len(self.turns) == 0 or scene.rgb is None or self.cfg.look_alike_margin is None:
+        if scene.rgb is None or self.cfg.look_alike_margin is None:
+            return pose
+        turns = self.bundle.look_alikes(self.entry.id)  # made on first use, kept by the bundle
+        if len(turns) == 0:
             return pose
         start = time.perf_counter()
         found = resolve_by_colour(
             self.obj_points,
             self.obj_normals,
             self.obj_colors,
-            self.turns,
+            turns,
             pose.R,
             pose.t,
             scene.depth_mm,

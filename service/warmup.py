@@ -62,8 +62,9 @@ def _check(result: EstimateResult) -> None:
 
 
 def warm_up(estimator: PoseEstimator, seed: int = 0, probes: list[Probe] | None = None, min_agreeing: int = 0) -> float:
-    """Run the synthetic frame through the estimator (network and one object's registration),
-    then the version's probes (`fcgf6d.probes`), of which `min_agreeing` must agree.
+    """Compute every object's look-alike turns, run the synthetic frame through the estimator
+    (network and one object's registration), then the version's probes (`fcgf6d.probes`), of
+    which `min_agreeing` must agree.
 
     Returns:
         The warm-up time in ms.
@@ -76,6 +77,11 @@ def warm_up(estimator: PoseEstimator, seed: int = 0, probes: list[Probe] | None 
     objects = sorted(estimator.bundle.objects)
     if not objects:
         raise WarmupError("the model has no objects")
+    if estimator.cfg.look_alike_margin is not None:
+        # Each object's look-alike turns (0.1-0.3 s each on the 2-core CPU), so that no
+        # object's first request pays for them (the bundle keeps them).
+        for object_id in objects:
+            estimator.bundle.look_alikes(object_id)
     result = estimator.estimate(synthetic_frame(seed=seed), objects=objects[:1], max_instances=1)
     _check(result)
     if probes:

@@ -100,6 +100,23 @@ def test_only_objects_with_look_alikes_are_checked_and_the_check_keeps_right_pos
         assert right.get(0.1, False) or not right.get(None, False), (inst.obj_id, right)
 
 
+def test_warm_up_computes_every_objects_look_alikes_before_serving(bundle) -> None:
+    """The service's warm-up leaves each object's look-alike turns in the bundle, so that no
+    object's first request computes them (0.1-0.3 s each on the 2-core CPU); with the check off
+    it computes none."""
+    import dataclasses
+
+    from service.warmup import warm_up
+
+    for margin, expected in ((0.1, set(bundle.objects)), (None, set())):
+        fresh = dataclasses.replace(bundle)  # the same model with an empty look-alike cache
+        assert fresh._look_alikes == {}
+        assert warm_up(PoseEstimator(fresh, EstimatorConfig(look_alike_margin=margin))) > 0
+        assert set(fresh._look_alikes) == expected, sorted(fresh._look_alikes)
+        for oid in expected:
+            np.testing.assert_array_equal(fresh._look_alikes[oid], bundle.look_alikes(oid))
+
+
 @pytest.fixture(scope="module")
 def production_results(bundle, production, fresh_frames) -> list[tuple[bool, float | None]]:
     return [r for frame in fresh_frames for r in solve_boxed_instances(bundle, production, frame)]

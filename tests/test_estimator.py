@@ -434,8 +434,9 @@ def test_each_round_of_extra_crops_goes_through_in_crop_passes(scene, crop_passe
 def _unsettled_box_free_search(bundle, oracle, rgbd: Frame, asked: list[int], **settings):
     """The search of `asked` without boxes, 2 proposals each and nothing ever settled (stop at
     1.0), with the oracle for every crop: (prepared scene, regions, object ids per extra pass)."""
+    # Few RANSAC iterations: nothing settles at 1.0 whatever the poses, and only the crops count here.
     cfg = EstimatorConfig(
-        ransac_iterations=1000, proposals_per_object=2, proposals_per_neutral_object=2, proposal_stop_confidence=1.0, **settings
+        ransac_iterations=200, proposals_per_object=2, proposals_per_neutral_object=2, proposal_stop_confidence=1.0, **settings
     )
     estimator = _OracleCrops(_crop_bundle(bundle), cfg, oracle)
     prepared = estimator.prepare(rgbd, estimator.request(asked))

@@ -19,14 +19,14 @@ from training.onboard_stages import BUDGETS, STAGES
 
 pytestmark = [pytest.mark.onboard, pytest.mark.slow]
 
-# Tiny: a few frames each and 3 training steps. Enough calibration frames that the barely tuned
-# networks give some right poses (the fit needs both outcomes).
+# Tiny: a few frames each and 3 training steps. Enough calibration frames (6) that the barely
+# tuned networks give some right poses (the fit needs both outcomes).
 TINY = BUDGETS["quick"].model_copy(
     update=dict(
         train_scenes=1,
         train_frames_per_scene=3,
         calib_scenes=2,
-        calib_frames_per_scene=5,
+        calib_frames_per_scene=3,
         heldout_scenes=2,
         heldout_frames_per_scene=2,
         steps=3,
@@ -116,7 +116,11 @@ def test_two_objects_end_to_end_are_served_with_their_given_names(tmp_path: Path
     info = json.loads((LMO_MODELS / "models_info.json").read_text())
     (models / "models_info.json").write_text(json.dumps({k: info[k] for k in ("1", "5")}))
     names = {"1": "monkey", "5": "tin"}
-    rc, store, work = onboard(models, names, tmp_path)
+    # One real negative frame of the two (the other test reads both).
+    negatives = tmp_path / "real" / "test"
+    shutil.copytree(REAL_YCBV.parent, negatives.parent)
+    shutil.rmtree(negatives / "000049")
+    rc, store, work = onboard(models, names, tmp_path, negatives=negatives)
     assert rc == 0
     check_published(store, work, names)
     with live_server(model_store=store, model="mine@production", reload_poll_s=0) as server:
