@@ -12,6 +12,7 @@ measures, per frame:
 
     python bench/sensor_stats.py                     # table
     python bench/sensor_stats.py --renders 8 --json sensor.json
+    python bench/sensor_stats.py --config training/configs/synth_sensor_real.json   # another sensor model
 """
 
 from __future__ import annotations
@@ -83,15 +84,17 @@ def real_frames() -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
     return [(f"real {s.scene_id:06d}/{s.im_id}", s.rgb, s.depth_mm, s.K) for s in (split[i] for i in range(len(split)))]
 
 
-def rendered_frames(count: int, seed: int) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
-    """(name, rgb, depth_mm, K) of `count` frames of the project's renderer (its default
-    training configuration, LM-O objects)."""
+def rendered_frames(count: int, seed: int, config: Path | None = None) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """(name, rgb, depth_mm, K) of `count` frames of the project's renderer (LM-O objects), in
+    its default training configuration or with a `SynthConfig` JSON file laid over it."""
+    import json
+
     from fcgf6d.objects import LMO_NAMES, load_catalogue
     from training.synth.config import SynthConfig
     from training.synth.writer import render_scene
 
     catalogue = load_catalogue(REPO / "data" / "lmo" / "models", names=LMO_NAMES)
-    cfg = SynthConfig.model_validate({"frames_per_scene": 1})
+    cfg = SynthConfig.model_validate({**(json.loads(config.read_text()) if config else {}), "frames_per_scene": 1})
     frames = []
     for scene_id in range(count):
         (frame,) = render_scene(catalogue, cfg, seed, scene_id, nthreads=1)
@@ -103,11 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--renders", type=int, default=6, help="rendered frames to measure")
     parser.add_argument("--seed", type=int, default=7070, help="render seed (no split uses it)")
+    parser.add_argument("--config", type=Path, default=None, help="SynthConfig JSON for the renders (default: the training defaults)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     rows, records = [], []
     groups: dict[str, list[dict[str, float]]] = {"real": [], "render": []}
-    for name, rgb, depth, K in real_frames() + rendered_frames(args.renders, args.seed):
+    for name, rgb, depth, K in real_frames() + rendered_frames(args.renders, args.seed, args.config):
         stats = frame_stats(rgb, depth, K)
         groups[name.split()[0]].append(stats)
         rows.append({"frame": name, **stats})
@@ -115,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         finite = {k: [v[k] for v in values if np.isfinite(v[k])] for k in (values[0] if values else {})}
         mean = {k: float(np.mean(vals)) if vals else float("nan") for k, vals in finite.items()}  # nan: no such pixel in any frame
         rows.append({"frame": f"mean of {len(values)} {source}", **mean})
-        records += [record("sensor_stats", {"source": source, "frames": len(values)}, k, v) for k, v in mean.items() if np.isfinite(v)]
+        params = {"source": source, "frames": len(values), "config": str(args.config) if args.config and source == "render" else None}
+        records += [record("sensor_stats", params, k, v) for k, v in mean.items() if np.isfinite(v)]
     print(format_table(rows, floatfmt=".3f"))
     if args.json:
         write_records(args.json, records)

@@ -282,3 +282,9 @@ def test_sensor_stats_bench_compares_real_frames_with_renders(tmp_path: Path) ->
         assert 0 <= by_source[(source, "missing")] <= 1 and 0 <= by_source[(source, "saturation")] <= 1
         assert 0 < by_source[(source, "plane_noise_mm")] < 20  # a table plane within millimetres
     assert by_source[("real", "missing_bright")] > 0  # the real sensor loses depth on bright, shiny surfaces
+    # The sensor model of the sensor split: highlights that saturate and lose their depth, as the real ones do.
+    config = REPO / "training" / "configs" / "synth_sensor_real.json"
+    shiny = _run_bench("sensor_stats.py", "--renders", "1", "--config", str(config), out=tmp_path / "c.json")
+    rendered = {r["metric"]: r["value"] for r in shiny if r["params"]["source"] == "render"}
+    assert {r["params"]["config"] for r in shiny if r["params"]["source"] == "render"} == {str(config)}
+    assert rendered["missing_bright"] > 0.5 and ("render", "missing_bright") not in by_source  # the default renders never saturate

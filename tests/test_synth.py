@@ -140,6 +140,46 @@ def test_kinect_depth_noise_model() -> None:
         kinect_depth(z, cos[:10], cfg, np.random.default_rng(0))
 
 
+def test_saturated_pixels_and_a_wider_ring_lose_depth_only_when_asked() -> None:
+    z = np.full((100, 100), 1000.0, np.float32)
+    z[50:, :] = 1500.0  # one depth edge, at rows 49-50
+    cos = np.ones_like(z)
+    saturated = np.zeros(z.shape, bool)
+    saturated[10:30, 10:30] = True
+    plain = DepthNoiseConfig(blobs=(0, 0), pixel_dropout_prob=0.0, edge_drop_prob=1.0, edge_ring_drop_prob=1.0)
+    base = kinect_depth(z, cos, plain, np.random.default_rng(0), saturated=saturated)
+    assert np.all(base[10:30, 10:30] > 0)  # saturated_drop_prob 0: the mask changes nothing
+    np.testing.assert_array_equal(base, kinect_depth(z, cos, plain, np.random.default_rng(0)))
+    shiny = plain.model_copy(update={"saturated_drop_prob": 1.0, "edge_ring_px": 3})
+    d = kinect_depth(z, cos, shiny, np.random.default_rng(0), saturated=saturated)
+    assert np.all(d[10:30, 10:30] == 0) and np.all(d[35:44, :] > 0)
+    # The edge is rows 49-50: a ring of 1 px drops rows 48-51, of 3 px rows 46-53.
+    assert np.all(base[48:52, :] == 0) and np.all(base[[47, 52], :] > 0)
+    assert np.all(d[46:54, :] == 0) and np.all(d[[45, 54], :] > 0)
+    with pytest.raises(ValueError, match="saturated"):
+        kinect_depth(z, cos, shiny, np.random.default_rng(0), saturated=saturated[:10])
+
+
+def test_camera_knobs_change_the_image_not_the_scene(catalogue) -> None:
+    """Highlights, exposure and white balance are drawn after everything else: the scene, the
+    views and the ground truth are those of the plain config; the image is warmer and saturates,
+    and with `saturated_drop_prob` its saturated pixels have no depth."""
+    plain = small_config().model_copy(update={"frames_per_scene": 1})  # later views of a scene draw after the first's camera
+    camera = plain.model_copy(
+        update={
+            "view": plain.view.model_copy(update={"specular": (0.8, 0.8), "exposure": (1.6, 1.6), "red_gain": (1.3, 1.3)}),
+            "depth": plain.depth.model_copy(update={"saturated_drop_prob": 1.0}),
+        }
+    )
+    for a, b in zip(render_scene(catalogue, plain, seed=3, scene_id=0), render_scene(catalogue, camera, seed=3, scene_id=0)):
+        np.testing.assert_allclose(a.R_w2c, b.R_w2c)
+        assert [(i.obj_id, i.px_count_visib) for i in a.instances] == [(i.obj_id, i.px_count_visib) for i in b.instances]
+        hot = b.rgb.max(axis=2) >= 250
+        assert hot.mean() > (a.rgb.max(axis=2) >= 250).mean() and not np.any(b.depth_mm[hot])
+        r_over_g = lambda rgb: rgb[..., 0].astype(float).mean() / rgb[..., 1].astype(float).mean()  # noqa: E731
+        assert r_over_g(b.rgb) > r_over_g(a.rgb)
+
+
 @pytest.mark.slow
 def test_split_is_deterministic_and_complete(tmp_path: Path) -> None:
     cfg = small_config()

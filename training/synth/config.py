@@ -87,6 +87,13 @@ class ViewConfig(_Strict):
     shadows: bool = True
     rgb_noise_std: float = Field(2.0, ge=0, description="Gaussian pixel noise, in 0-255 units")
     tint_strength: float = Field(0.15, ge=0, lt=1, description="each colour channel of the light is scaled by 1 - this x U(0, 1)")
+    # What a real camera adds to the light (docs/data.md, "Real sensor vs renders"); the defaults
+    # leave the image as lit.
+    specular: Range = Field((0.0, 0.0), description="white Blinn-Phong highlight strength per view (0: matte)")
+    shininess: Range = Field((20.0, 60.0), description="Blinn-Phong exponent per view")
+    exposure: Range = Field((1.0, 1.0), description="gain on the lit image before it clips at 255 (> 1 saturates highlights)")
+    red_gain: Range = Field((1.0, 1.0), description="camera white balance: the red channel's gain per view")
+    blue_gain: Range = Field((1.0, 1.0), description="camera white balance: the blue channel's gain per view")
     min_visible_objects: int = Field(1, ge=0, description="views with fewer objects >= 10 % visible are redrawn")
     max_view_attempts: int = Field(20, ge=1)
 
@@ -101,6 +108,10 @@ class DepthNoiseConfig(_Strict):
     edge_min_mm: float = Field(15.0, ge=0)
     edge_drop_prob: float = Field(0.85, ge=0, le=1)
     edge_ring_drop_prob: float = Field(0.3, ge=0, le=1, description="for pixels next to an edge")
+    edge_ring_px: int = Field(1, ge=1, le=8, description="how far from an edge the ring reaches")
+    saturated_drop_prob: float = Field(
+        0.0, ge=0, le=1, description="pixels whose image is saturated (a channel >= 250: specular, white) lose depth with this probability"
+    )
     blobs: IntRange = (0, 10)
     blob_radius_px: Range = (1.5, 6.0)
     pixel_dropout_prob: float = Field(0.002, ge=0, le=1)

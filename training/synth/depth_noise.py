@@ -28,7 +28,9 @@ def depth_edges(z_mm: np.ndarray, cfg: DepthNoiseConfig) -> np.ndarray:
     return jump > np.maximum(cfg.edge_min_mm, cfg.edge_rel * far)
 
 
-def kinect_depth(z_mm: np.ndarray, cos_incidence: np.ndarray, cfg: DepthNoiseConfig, rng: np.random.Generator) -> np.ndarray:
+def kinect_depth(
+    z_mm: np.ndarray, cos_incidence: np.ndarray, cfg: DepthNoiseConfig, rng: np.random.Generator, saturated: np.ndarray | None = None
+) -> np.ndarray:
     """Turn clean depth into a Kinect-like measurement.
 
     Args:
@@ -36,10 +38,14 @@ def kinect_depth(z_mm: np.ndarray, cos_incidence: np.ndarray, cfg: DepthNoiseCon
         cos_incidence: (H, W) float32 |cos| of the angle between surface normal and viewing ray.
         cfg: noise parameters.
         rng: random generator (the only source of randomness).
+        saturated: (H, W) bool pixels whose image is saturated (specular or white): with
+            `saturated_drop_prob` they lose depth, as a structured-light or ToF sensor loses
+            them (docs/data.md: 87 % of a real frame's brightest pixels have none).
 
     Returns:
         (H, W) uint16 depth in whole mm, 0 = no measurement. Dropouts: grazing angles, depth
-        edges (and, less often, their neighbours), random blobs and single pixels, out of range.
+        edges (and, less often, a ring `edge_ring_px` wide around them), saturated pixels, random
+        blobs and single pixels, out of range.
     """
     if z_mm.ndim != 2 or cos_incidence.shape != z_mm.shape:
         raise ValueError(f"z_mm (H, W) and cos_incidence of the same shape expected, got {z_mm.shape}, {cos_incidence.shape}")
@@ -47,7 +53,8 @@ def kinect_depth(z_mm: np.ndarray, cos_incidence: np.ndarray, cfg: DepthNoiseCon
     valid = z_mm > 0
     valid &= cos_incidence > np.cos(np.deg2rad(cfg.grazing_deg))
     edges = depth_edges(z_mm, cfg)
-    ring = cv2.dilate(edges.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~edges
+    width = 2 * cfg.edge_ring_px + 1
+    ring = cv2.dilate(edges.astype(np.uint8), np.ones((width, width), np.uint8)).astype(bool) & ~edges
     u = rng.random((h, w), dtype=np.float32)
     valid &= ~(edges & (u < cfg.edge_drop_prob))
     valid &= ~(ring & (u < cfg.edge_ring_drop_prob))
@@ -60,4 +67,9 @@ def kinect_depth(z_mm: np.ndarray, cos_incidence: np.ndarray, cfg: DepthNoiseCon
     valid &= blob_mask == 0
     noisy = z_mm + rng.standard_normal((h, w), dtype=np.float32) * axial_sigma_mm(z_mm, cfg).astype(np.float32)
     valid &= (noisy >= cfg.min_depth_mm) & (noisy <= min(cfg.max_depth_mm, 65535.0))
+    if saturated is not None and cfg.saturated_drop_prob > 0:
+        if saturated.shape != z_mm.shape:
+            raise ValueError(f"saturated must be (H, W) = {z_mm.shape}, got {saturated.shape}")
+        # Drawn only when used, after every other draw: the default model's depth stays as it was.
+        valid &= ~(saturated & (rng.random((h, w), dtype=np.float32) < cfg.saturated_drop_prob))
     return np.where(valid, np.rint(noisy), 0).astype(np.uint16)

@@ -35,6 +35,11 @@ class ViewParams:
     diffuse: float
     tint: np.ndarray  # (3,) light colour
     background: np.ndarray  # (3,) RGB in [0, 1] where no surface is hit
+    # The camera's side (ViewConfig.specular ... blue_gain); the defaults leave the image as lit.
+    specular: float = 0.0
+    shininess: float = 40.0
+    exposure: float = 1.0
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -108,15 +113,34 @@ def sample_view(layout: Layout, cfg: ViewConfig, rng: np.random.Generator) -> Vi
     R, t = look_at(eye, target, np.deg2rad(rng.uniform(-cfg.roll_max_deg, cfg.roll_max_deg)))
     lel, laz = np.deg2rad(rng.uniform(*cfg.light_elevation_deg)), rng.uniform(0, 2 * np.pi)
     light = np.array([np.cos(lel) * np.cos(laz), np.cos(lel) * np.sin(laz), np.sin(lel)])
+    ambient, diffuse = float(rng.uniform(*cfg.ambient)), float(rng.uniform(*cfg.diffuse))
+    tint, background = 1.0 - cfg.tint_strength * rng.random(3), rng.random(3) * 0.8
+    # Drawn after the rest of the view, and only for ranges that vary: with the defaults nothing
+    # is drawn, so every split rendered before these knobs is unchanged; with them a view's
+    # pose and light are still the plain config's (the views after it in a scene shift).
+    shiny = cfg.specular != (0.0, 0.0)
+    specular, shininess, exposure, red, blue = (
+        _draw(rng, r) for r in (cfg.specular, cfg.shininess if shiny else (40.0, 40.0), cfg.exposure, cfg.red_gain, cfg.blue_gain)
+    )
     return ViewParams(
         R_c_w=R,
         t_c_w=t,
         light_dir=light,
-        ambient=float(rng.uniform(*cfg.ambient)),
-        diffuse=float(rng.uniform(*cfg.diffuse)),
-        tint=1.0 - cfg.tint_strength * rng.random(3),
-        background=rng.random(3) * 0.8,
+        ambient=ambient,
+        diffuse=diffuse,
+        tint=tint,
+        background=background,
+        specular=specular,
+        shininess=shininess,
+        exposure=exposure,
+        white_balance=(red, 1.0, blue),
     )
+
+
+def _draw(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
+    """U(bounds), without a draw when the range is one value."""
+    lo, hi = bounds
+    return float(lo) if lo == hi else float(rng.uniform(lo, hi))
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
@@ -254,8 +278,17 @@ class SceneRenderer:
             shadowed = self._shadow_scene.test_occlusions(self._o3d.core.Tensor(rays), nthreads=self.nthreads).numpy()
             lambert[lit[shadowed]] = 0.0
         gain = (view.ambient + view.diffuse * lambert)[:, None] * view.tint.astype(np.float32)
-        cos_inc = np.abs(np.einsum("nc,nc->n", face_n, d)) * take(self._inv_ray_norm)
-        return albedo * gain, cos_inc
+        inv_norm = take(self._inv_ray_norm)
+        cos_inc = np.abs(np.einsum("nc,nc->n", face_n, d)) * inv_norm
+        colour = albedo * gain
+        if view.specular > 0:
+            # Blinn-Phong: a white highlight where the normal bisects the light and the eye
+            # (shadowed pixels have lambert 0 and get none).
+            half = light[None, :] - d * inv_norm[:, None]
+            half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-9)
+            highlight = np.clip(np.einsum("nc,nc->n", normal, half), 0.0, None) ** np.float32(view.shininess)
+            colour += (np.float32(view.specular) * highlight * (lambert > 0))[:, None] * view.tint.astype(np.float32)
+        return colour, cos_inc
 
     def render(self, view: ViewParams, rng: np.random.Generator, rgb_noise_std: float = 2.0) -> Frame:
         """Render one view: RGB with shading and noise, Kinect-like depth, and per-instance ground truth."""
@@ -266,12 +299,13 @@ class SceneRenderer:
         image = np.empty((h * w, 3), np.float32)
         image[:] = view.background
         image[hit] = colour
-        image = image * np.float32(255.0) + rng.standard_normal(image.shape, dtype=np.float32) * np.float32(rgb_noise_std)
+        camera = np.float32(255.0 * view.exposure) * np.asarray(view.white_balance, np.float32)
+        image = image * camera + rng.standard_normal(image.shape, dtype=np.float32) * np.float32(rgb_noise_std)
         rgb = np.clip(np.rint(image), 0, 255).astype(np.uint8).reshape(h, w, 3)
         z = np.where(hit, hits["t_hit"], 0.0).astype(np.float32).reshape(h, w)
         cos_map = np.zeros(h * w, np.float32)
         cos_map[hit] = cos_inc
-        depth = kinect_depth(z, cos_map.reshape(h, w), self.depth_cfg, rng)
+        depth = kinect_depth(z, cos_map.reshape(h, w), self.depth_cfg, rng, saturated=rgb.max(axis=2) >= 250)
         gid = hits["geometry_ids"].reshape(h, w)
         instances = []
         for idx, inst in enumerate(self.layout.instances):
