@@ -305,12 +305,48 @@ def test_republishing_a_version_keeps_its_networks_and_preprocessing(tmp_path, c
         (["--from-version", REF, "--run", "runs/x"], "not allowed with"),
         (["--from-version", REF, "--train-command", "x"], "--train-command"),
         (["--from-version", REF, "--estimator", '{"hypotheses": 0}'], "hypotheses"),
+        (["--from-version", REF, "--split-metrics", "free=runs/x"], "--split-metrics goes with --eval-split"),
+        (["--from-version", REF, "--eval-split", "runs/x", "--split-metrics", "free"], "expected NAME=SPLIT"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, "--models", str(LMO_MODELS), "--store", str(tmp_path / "store")])
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
     assert target.list_versions("lmo") == [version]
+
+
+@pytest.mark.slow
+def test_a_publish_records_each_held_out_split_and_the_card_shows_them(tmp_path, one_frame_split) -> None:
+    """`split_metrics` evaluates more held-out splits beside the upright one, with the same
+    priors, into `metrics.splits`; the model card has a per-object table for each."""
+    from training.model_card import render_card
+    from training.publish import publish_version
+
+    source, target = ModelStore(default_root()), ModelStore(tmp_path / "store")
+    with pytest.raises(ValueError, match="needs eval_split"):
+        publish_version(source, REF, LMO_MODELS, target, "lmo", split_metrics={"free": one_frame_split}, probes=0)
+    version = publish_version(
+        source,
+        REF,
+        LMO_MODELS,
+        target,
+        "lmo",
+        carry_metrics=False,
+        confidence=source.read_manifest(REF)["confidence"],
+        eval_split=one_frame_split,
+        split_metrics={"free": one_frame_split},
+        eval_priors=("gt",),
+        max_frames=1,
+        probes=0,
+    )
+    metrics = target.read_manifest(f"lmo@{version}")["metrics"]
+    free = metrics["splits"]["free"]
+    assert free["split"] == str(one_frame_split) and set(free["by_prior"]) == {"gt"}
+    # The same split, the same networks and search: the same numbers as the upright metrics.
+    timeless = lambda summary: {k: v for k, v in summary.items() if k != "ms/object"}  # noqa: E731
+    assert timeless(free["by_prior"]["gt"]["summary"]) == timeless(metrics["by_prior"]["gt"]["summary"])
+    card = render_card({"lmo": {version: target.read_manifest(f"lmo@{version}")}}, {"lmo": {"production": version}}, {})
+    assert f"Held-out split `free` (`{one_frame_split}`), prior `gt`:" in card
 
 
 @pytest.mark.slow

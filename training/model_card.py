@@ -194,8 +194,8 @@ def _calibration(calibration: dict[str, Any]) -> str:
     return text + f"), AUC {_fmt(calibration.get('roc_auc'), 3)}"
 
 
-def _per_object(manifest: dict[str, Any], prior: str | None = None) -> list[str]:
-    metrics = manifest.get("metrics", {})
+def _per_object(metrics: dict[str, Any], prior: str | None = None) -> list[str]:
+    """The per-object table of a manifest's `metrics` (or one of its `splits`), for `prior`."""
     rows = metrics.get("by_prior", {}).get(prior, {}).get("per_object", []) if prior else metrics.get("per_object", [])
     lines = [
         "| object | instances | ADD(S)-0.1d | ADD-S AUC | median rotation error (deg) | median translation error (mm) |",
@@ -206,6 +206,20 @@ def _per_object(manifest: dict[str, Any], prior: str | None = None) -> list[str]
             f"| {row['object']} | {int(row['instances'])} | {_fmt(row.get('ADD(S)-0.1d'), 3)} | "
             f"{_fmt(row.get('ADD-S AUC'), 1)} | {_fmt(row.get('RRE deg (median)'), 1)} | {_fmt(row.get('RTE mm (median)'), 1)} |"
         )
+    return lines
+
+
+def _split_tables(splits: dict[str, Any]) -> list[str]:
+    """Per-object tables of the further held-out splits (`training.publish --split-metrics`)."""
+    lines: list[str] = []
+    for split_name, metrics in splits.items():
+        for prior in metrics.get("by_prior", {}):
+            lines += [
+                f"Held-out split `{split_name}` (`{metrics.get('split', '?')}`), prior `{prior}`:",
+                "",
+                *_per_object(metrics, prior),
+                "",
+            ]
     return lines
 
 
@@ -255,11 +269,12 @@ def render_card(
                     [
                         line
                         for prior in manifest["metrics"]["by_prior"]
-                        for line in [f"Prior `{prior}`:", "", *_per_object(manifest, prior), ""]
+                        for line in [f"Prior `{prior}`:", "", *_per_object(manifest["metrics"], prior), ""]
                     ]
                     if "by_prior" in manifest.get("metrics", {})
-                    else [*_per_object(manifest), ""]
+                    else [*_per_object(manifest.get("metrics", {})), ""]
                 ),
+                *_split_tables(manifest.get("metrics", {}).get("splits", {})),
                 f"Reproduce: `{manifest.get('training', {}).get('command', '')}` then `{manifest.get('command', '')}` "
                 "(`docs/training.md` explains the recipe).",
                 "",

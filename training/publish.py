@@ -177,6 +177,7 @@ def publish_networks(
     eval_priors: tuple[str, ...] | None = None,
     probes: int = 3,
     metrics: dict[str, Any] | None = None,
+    split_metrics: Mapping[str, str | Path] | None = None,
 ) -> int:
     """Compute the object cache, optionally calibrate and evaluate, and publish a new version.
 
@@ -187,7 +188,13 @@ def publish_networks(
         reproduce them); 0 for none.
     metrics: ready held-out metrics (`held_out_metrics`, measured on these networks and
         confidence) instead of evaluating on `eval_split`.
+    split_metrics: more held-out splits by name (e.g. {"free": ..., "sensor": ...}: objects in
+        any orientation, the sensor model of `training/configs/synth_sensor_real.json`), each
+        evaluated with the same priors into `metrics.splits[name]`; `eval_split` is the
+        "upright" one. Needs `eval_split`.
     """
+    if split_metrics and not eval_split:
+        raise ValueError("split_metrics needs eval_split (the upright held-out split its metrics sit beside)")
     objects = build_object_cache(object_net, catalogue, preprocess, seed=seed)
     files = bundle_files(scene_net, object_net, objects)
     manifest: dict[str, Any] = {
@@ -226,6 +233,10 @@ def publish_networks(
         bundle.manifest["confidence"] = manifest.get("confidence")
         if eval_split:
             manifest["metrics"] = held_out_metrics(bundle, eval_split, eval_priors or (prior,), max_frames)
+            manifest["metrics"]["splits"] = {
+                split_name: held_out_metrics(bundle, path, eval_priors or (prior,), max_frames)
+                for split_name, path in (split_metrics or {}).items()
+            }
         if probes:
             from fcgf6d.probes import probe_files
             from training.probes import PROBE_SEED, choose_probes, min_agreeing
@@ -345,7 +356,7 @@ def publish_version(
     catalogue = [dataclasses.replace(o, name=kept[o.id]) if o.id in kept else o for o in catalogue]
     training = {**(manifest.get("training") or {}), "republished_from": f"{manifest['name']}@{manifest['version']}"}
     if carry_metrics:
-        changed = [k for k in ("calib_split", "eval_split", "confidence", "metrics") if kwargs.get(k)]
+        changed = [k for k in ("calib_split", "eval_split", "split_metrics", "confidence", "metrics") if kwargs.get(k)]
         if kwargs.get("estimator") not in (None, {}, manifest.get("estimator") or {}):
             changed.append("estimator")
         if changed:
@@ -384,6 +395,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-split", default=None, help="held-out BOP split whose metrics go into the manifest")
     parser.add_argument("--prior", choices=["none", "gt"], default="none", help="detection prior of the held-out metrics")
     parser.add_argument(
+        "--split-metrics",
+        action="append",
+        default=[],
+        metavar="NAME=SPLIT",
+        help="another held-out split evaluated beside --eval-split, e.g. free=runs/lmo_heldout_free (repeatable)",
+    )
+    parser.add_argument(
         "--eval-prior",
         choices=["none", "gt"],
         nargs="+",
@@ -416,8 +434,17 @@ def main(argv: list[str] | None = None) -> int:
         names = read_names(args.names) if args.names else None
     except ValueError as exc:
         parser.error(f"--names: {exc}")
+    split_metrics: dict[str, str] = {}
+    for item in args.split_metrics:
+        split_name, sep, path = item.partition("=")
+        if not (sep and split_name and path) or split_name in split_metrics:
+            parser.error(f"--split-metrics: expected NAME=SPLIT with a new NAME, got {item!r}")
+        split_metrics[split_name] = path
+    if split_metrics and not args.eval_split:
+        parser.error("--split-metrics goes with --eval-split")
     common: dict[str, Any] = dict(
         names=names,
+        split_metrics=split_metrics or None,
         calib_split=args.calib_split,
         eval_split=args.eval_split,
         prior=args.prior,
