@@ -195,6 +195,33 @@ def test_latency_bench_applies_estimator_settings_and_refuses_bad_ones(tmp_path:
 
 
 @pytest.mark.slow
+def test_proposal_recall_bench_counts_each_visible_instance(one_frame_split: Path, tmp_path: Path) -> None:
+    """Every instance at least 30 % visible is counted once under its object; recall is a share,
+    the first-ranked proposal's never above any proposal's, and a wider radius never finds fewer."""
+    from training.bop import BopSplit
+
+    sample = BopSplit(one_frame_split)[0]
+    visible = [i for i in sample.instances if i.visib_fract >= 0.3]
+    by_radius = {}
+    for radius in ("0.25", "1.0"):
+        records = _run_bench("proposal_recall.py", "--split", str(one_frame_split), "--radius", radius, out=tmp_path / f"{radius}.json")
+        values = {(r["params"]["object"], r["metric"]): r["value"] for r in records}
+        by_radius[radius] = values
+        assert all(0 <= values[(o, "recall@1")] <= values[(o, "recall")] <= 1 for o, m in values if m == "recall")
+    assert by_radius["1.0"][("all", "recall")] >= by_radius["0.25"][("all", "recall")]
+    objects = {o for o, _ in by_radius["0.25"]} - {"all"}
+    assert len(objects) == len({i.obj_id for i in visible}) and len(visible) > 0
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "proposal_recall.py"), "--split", str(one_frame_split), "--radius", "0"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2 and "--radius" in proc.stderr
+
+
+@pytest.mark.slow
 def test_accuracy_bench_runs_both_methods_on_a_rendered_split(one_frame_split: Path, tmp_path: Path) -> None:
     from fcgf6d.registration import ConfidenceModel
 
