@@ -24,6 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from fcgf6d.estimator import Frame, PoseEstimator  # noqa: E402
+from fcgf6d.estimator_config import EstimatorConfig, parse_estimator_settings  # noqa: E402
 from fcgf6d.metrics import format_table  # noqa: E402
 from model_store import ModelStore, default_root  # noqa: E402
 from records import record, write_records  # noqa: E402
@@ -39,12 +40,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--min-visib", type=float, default=0.3, help="instances at least this visible count")
     parser.add_argument("--radius", type=float, default=0.25, help="a proposal within this x diameter of the centre finds it")
+    parser.add_argument("--estimator", default="{}", metavar="JSON", help="estimator settings over the checkpoint's")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if not 0 < args.radius <= 2:
         parser.error(f"--radius must be in (0, 2], got {args.radius}")
+    try:
+        settings = parse_estimator_settings(args.estimator)
+    except ValueError as exc:
+        parser.error(f"--estimator: {exc}")
     bundle = load_bundle_from_store(ModelStore(args.store or default_root()), args.model, "cpu")
-    estimator = PoseEstimator(bundle)
+    estimator = PoseEstimator(bundle, EstimatorConfig.model_validate(settings))
     centres = {oid: 0.5 * (e.points_mm.numpy().min(0) + e.points_mm.numpy().max(0)) for oid, e in bundle.objects.items()}
     reader = BopSplit(args.split)
     stats: dict[int, dict[str, list[float]]] = {oid: {"first": [], "any": [], "rank": [], "proposals": []} for oid in bundle.objects}
@@ -68,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             if near:
                 mine["rank"].append(float(near[0]))
     rows, records = [], []
-    params = {"split": str(args.split), "model": args.model, "radius": args.radius, "min_visib": args.min_visib}
+    params = {"split": str(args.split), "model": args.model, "radius": args.radius, "min_visib": args.min_visib, "estimator": settings}
     for oid, mine in sorted(stats.items()):
         if not mine["any"]:
             continue

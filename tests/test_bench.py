@@ -211,14 +211,15 @@ def test_proposal_recall_bench_counts_each_visible_instance(one_frame_split: Pat
     assert by_radius["1.0"][("all", "recall")] >= by_radius["0.25"][("all", "recall")]
     objects = {o for o, _ in by_radius["0.25"]} - {"all"}
     assert len(objects) == len({i.obj_id for i in visible}) and len(visible) > 0
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "bench" / "proposal_recall.py"), "--split", str(one_frame_split), "--radius", "0"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and "--radius" in proc.stderr
+    for bad, named in ((["--radius", "0"], "--radius"), (["--estimator", '{"proposal": {"chroma_bins": 2}}'], "chroma_bins")):
+        proc = subprocess.run(
+            [sys.executable, str(REPO / "bench" / "proposal_recall.py"), "--split", str(one_frame_split), *bad],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert proc.returncode == 2 and named in proc.stderr, proc.stderr
 
 
 @pytest.mark.slow
