@@ -78,17 +78,15 @@ def main(argv: list[str] | None = None) -> int:
     for oid, mine in sorted(stats.items()):
         if not mine["any"]:
             continue
-        row = {
-            "object": bundle.objects[oid].name,
-            "instances": len(mine["any"]),
+        measured = {
             "proposals": float(np.mean(mine["proposals"])),
             "recall@1": float(np.mean(mine["first"])),
             "recall": float(np.mean(mine["any"])),
-            "rank": float(np.mean(mine["rank"])) if mine["rank"] else float("nan"),
         }
-        rows.append(row)
-        for metric in ("recall@1", "recall", "proposals"):
-            records.append(record("proposal_recall", {**params, "object": row["object"]}, metric, row[metric]))
+        name = bundle.objects[oid].name
+        rank = float(np.mean(mine["rank"])) if mine["rank"] else float("nan")
+        rows.append({"object": name, "instances": len(mine["any"]), **measured, "rank": rank})
+        records += [record("proposal_recall", {**params, "object": name}, metric, value) for metric, value in measured.items()]
     every = [v for mine in stats.values() for v in mine["any"]]
     firsts = [v for mine in stats.values() for v in mine["first"]]
     if every:
