@@ -30,10 +30,10 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from fcgf6d.estimator import PoseResult
+from fcgf6d.estimator import Frame, PoseResult
 from fcgf6d.frames import Cancelled
 from fcgf6d.passes import DeviceQueue
-from service.decode import EstimateInput, resolve_detections, resolve_objects
+from fcgf6d.pose_request import PoseRequest
 from service.errors import not_ready, overloaded
 from service.loader import LoadedModel
 from service.metrics import ServiceMetrics
@@ -251,30 +251,26 @@ class Engine:
 
     # ------------------------------------------------------------------ serving
 
-    async def estimate(self, request: EstimateInput, cancel: threading.Event | None = None) -> EstimateOutcome:
-        """Poses for one decoded request (raises ApiError 400 for unknown objects, 503 when not
-        ready, `Cancelled` once `cancel` is set: checked between stages and objects)."""
+    async def estimate(
+        self, model: LoadedModel, frame: Frame, request: PoseRequest, cancel: threading.Event | None = None
+    ) -> EstimateOutcome:
+        """Poses of `request` (resolved against `model`, which answers it whatever is swapped in
+        meanwhile) in `frame`; raises 503 when the engine is not running and `Cancelled` once
+        `cancel` is set (checked between stages and objects)."""
         cancel = cancel if cancel is not None else threading.Event()
-        model = self.require_model()
-        objects = resolve_objects(model.bundle, request.objects)
-        # Resolved once (400 for an unknown object, naming the catalogue), then carried as one
-        # PoseRequest through prepare and solve.
-        pose_request = model.estimator.request(
-            objects, resolve_detections(model.bundle, request.detections), request.max_instances, request.min_confidence, request.refine
-        )
         nothing = {"preprocess": 0.0, "network": 0.0, "registration": 0.0}
-        if not np.any(request.frame.depth):
+        if not np.any(frame.depth):
             # Nothing measured: every object is "not found"; the network has nothing to look at.
-            return EstimateOutcome(model, [], objects, nothing)
-        scene = await self.run_cpu(_unless_cancelled, cancel, model.estimator.prepare, request.frame, pose_request)
+            return EstimateOutcome(model, [], request.ids, nothing)
+        scene = await self.run_cpu(_unless_cancelled, cancel, model.estimator.prepare, frame, request)
         if scene.network_points < MIN_SCENE_POINTS:  # e.g. everything beyond max_depth_mm
-            return EstimateOutcome(model, [], objects, {**nothing, "preprocess": scene.timings_ms.get("preprocess", 0.0)})
+            return EstimateOutcome(model, [], request.ids, {**nothing, "preprocess": scene.timings_ms.get("preprocess", 0.0)})
         if not self._running:
             raise not_ready("the engine is not running (starting or shutting down)")
         # The solve sends its clouds to the device thread (self.device) and searches each object
         # as its pass comes back; the model it was prepared with answers, whatever swapped meanwhile.
         poses, not_found, timings = await self.run_cpu(
-            _unless_cancelled, cancel, model.estimator.solve, scene, None, pose_request, should_stop=cancel.is_set
+            _unless_cancelled, cancel, model.estimator.solve, scene, None, request, should_stop=cancel.is_set
         )
         timings = {"preprocess": scene.timings_ms.get("preprocess", 0.0), "network": 0.0, **timings}
         return EstimateOutcome(model, poses, not_found, timings)  # solve sorts both

@@ -17,7 +17,7 @@ from starlette.requests import ClientDisconnect
 
 from fcgf6d.frames import Cancelled
 from service.cost import Admission
-from service.decode import decode_estimate
+from service.decode import decode_estimate, resolve_detections, resolve_objects
 from service.engine import EstimateOutcome
 from service.errors import ApiError, overloaded
 from service.loader import LoadedModel
@@ -155,8 +155,17 @@ async def _answer(state: ServiceState, parts: dict[str, FormPart], cancel: threa
         catalogue_size=len(model.bundle.objects),
         admission=_admission(state, model) if settings.admission_model else None,
     )
+    # Resolved once against the model that answers (400 unknown_object naming its catalogue),
+    # then carried as one PoseRequest through prepare and solve.
+    request = model.estimator.request(
+        resolve_objects(model.bundle, decoded.objects),
+        resolve_detections(model.bundle, decoded.detections),
+        decoded.max_instances,
+        decoded.min_confidence,
+        decoded.refine,
+    )
     with engine.reserve(decoded.predicted_mb, decoded.predicted_s):
-        outcome = await engine.estimate(decoded, cancel)
+        outcome = await engine.estimate(model, decoded.frame, request, cancel)
     timings = {"decode": decoded.decode_ms, **outcome.timings_ms}  # the solve reports only the stages that ran
     timings["total"] = (loop.time() - received) * 1e3  # from the received body: decode included
     response = estimate_response(outcome, decoded.width, decoded.height, timings)
