@@ -256,7 +256,7 @@ class PoseEstimator:
         if request is None:
             request = scene.request
         elif request is not scene.request:
-            scene.request.part(request.ids, request.detections, request.max_instances)  # refuses what was not prepared
+            request.require_part_of(scene.request)
         entries, boxes, refine = request.objects, request.boxes, request.refine
         poses, not_found, timings = self.policy.solve(
             scene, scene_feats, [(e, boxes.get(e.id)) for e in entries], request.max_instances, request.min_confidence, refine, should_stop

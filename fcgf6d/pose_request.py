@@ -65,31 +65,40 @@ class PoseRequest:
         the scene prepared for all of it.
 
         Raises:
-            ValueError: an object or box this request does not ask for, or an object that has
-                boxes here asked for without one (the scene has no proposals for it).
+            ValueError: as `require_part_of`.
         """
-        asked = set(self.ids)
-        extra = sorted(set(objects) - asked)
-        if extra:
-            raise ValueError(f"objects {extra} are not part of the prepared request (objects {self.ids})")
-        prepared = {(int(d.object_id), tuple(d.bbox)) for d in self.detections}
-        unprepared = [(d.object_id, d.bbox) for d in detections if (int(d.object_id), tuple(d.bbox)) not in prepared]
-        if unprepared:
-            raise ValueError(f"boxes {unprepared} were not prepared with the scene")
-        boxed_here = {int(d.object_id) for d in detections}
-        lost_box = sorted((set(objects) - boxed_here) - set(self.box_free))
-        if lost_box:
-            raise ValueError(f"objects {lost_box} were prepared with boxes; ask for them with one of those boxes")
         wanted = set(objects)
-        limit = self.max_instances if max_instances is None else _instances(max_instances)
-        return PoseRequest(
+        part = PoseRequest(
             objects=tuple(e for e in self.objects if e.id in wanted),
             detections=tuple(detections),
-            max_instances=limit,
+            max_instances=self.max_instances if max_instances is None else _instances(max_instances),
             min_confidence=self.min_confidence,
             refine=self.refine,
             instances={i: n for i, n in self.instances.items() if i in wanted},
         )
+        extra = sorted(wanted - set(part.ids))  # ids `self` does not ask for have no entry here
+        if extra:
+            raise ValueError(f"objects {extra} are not part of the prepared request (objects {self.ids})")
+        part.require_part_of(self)
+        return part
+
+    def require_part_of(self, whole: PoseRequest) -> None:
+        """Check that a scene prepared for `whole` can answer this request.
+
+        Raises:
+            ValueError: an object or box `whole` does not ask for, or an object that has boxes
+                there asked for without one (the scene has no proposals for it).
+        """
+        extra = sorted(set(self.ids) - set(whole.ids))
+        if extra:
+            raise ValueError(f"objects {extra} are not part of the prepared request (objects {whole.ids})")
+        prepared = {(int(d.object_id), tuple(d.bbox)) for d in whole.detections}
+        unprepared = [(d.object_id, d.bbox) for d in self.detections if (int(d.object_id), tuple(d.bbox)) not in prepared]
+        if unprepared:
+            raise ValueError(f"boxes {unprepared} were not prepared with the scene")
+        lost_box = sorted(set(self.box_free) - set(whole.box_free))
+        if lost_box:
+            raise ValueError(f"objects {lost_box} were prepared with boxes; ask for them with one of those boxes")
 
 
 def resolve_request(
