@@ -57,6 +57,9 @@ class EstimatorConfig(BaseModel):
     # searches of the first overlap the pass of the rest: it pays only with cores to spare
     # (docs/benchmarks.md, "Where a request's time goes").
     crop_passes: int = Field(1, ge=1, le=16)
+    # Alone on a device thread, a request sends the next proposal crop of each unsettled object
+    # ahead, as a pass the device runs only when idle (`fcgf6d.search_rounds`, module doc).
+    prefetch_proposals: bool = True
     # A crop whose pose scores below the calibrated threshold is searched again at other centres
     # of its box (`fcgf6d.crops.fallback_centres`); the most confident pose wins.
     fallback: bool = True

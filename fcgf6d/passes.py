@@ -8,6 +8,8 @@ ready overlaps the pass of the others. Two implementations:
 - `DeviceQueue` owns one thread, the only one that runs the network (the service's device thread,
   see `service.engine`): passes wait in order, and the submissions of different requests that wait
   together go through in one batched pass (at most `max_points` points and `max_batch` requests).
+  A speculative submission (the crops a search will probably ask for next, see
+  `fcgf6d.search_rounds`) waits behind every other one: it only fills time the device would idle.
 
 `SearchThreads` holds an estimator's choice of passes and its pool of search threads.
 """
@@ -62,15 +64,23 @@ class PassSlot:
 
 
 class FeaturePasses(Protocol):
-    def submit(self, network: NetworkFn, clouds: Sequence[Any], owner: object = None) -> Future[PassResult]:
-        """The features of `clouds` by `network`, as a future; `owner` names the request."""
+    # Whether passes run beside the caller (another thread): only then is a speculative pass
+    # worth submitting, as it can fill time the device would otherwise idle.
+    runs_aside: bool
+
+    def submit(self, network: NetworkFn, clouds: Sequence[Any], owner: object = None, speculative: bool = False) -> Future[PassResult]:
+        """The features of `clouds` by `network`, as a future; `owner` names the request. A
+        `speculative` pass runs after every other waiting one; cancelling its future before it
+        starts skips it."""
         ...
 
 
 class InlinePasses:
     """Runs every pass at once in the calling thread."""
 
-    def submit(self, network: NetworkFn, clouds: Sequence[Any], owner: object = None) -> Future[PassResult]:
+    runs_aside = False
+
+    def submit(self, network: NetworkFn, clouds: Sequence[Any], owner: object = None, speculative: bool = False) -> Future[PassResult]:
         future: Future[PassResult] = Future()
         start = time.perf_counter()
         try:
@@ -88,6 +98,7 @@ class _Submission:
     clouds: Sequence[Any]
     owner: object
     future: Future[PassResult]
+    speculative: bool = False
     enqueued_at: float = field(default_factory=time.perf_counter)
 
     @property
@@ -119,6 +130,7 @@ class DeviceQueue:
         on_pass: Callable[[int, float, int], None] | None = None,
         name: str = "pose-device",
     ) -> None:
+        self.runs_aside = True
         self.max_points, self.max_batch, self.batch_wait_ms = max_points, max_batch, batch_wait_ms
         self._initializer, self._on_pass, self._torch_threads = initializer, on_pass, torch_threads
         self._pending: deque[_Submission] = deque()
@@ -132,7 +144,7 @@ class DeviceQueue:
         """Submissions waiting for the device."""
         return len(self._pending)
 
-    def submit(self, network: NetworkFn, clouds: Sequence[Any], owner: object = None) -> Future[PassResult]:
+    def submit(self, network: NetworkFn, clouds: Sequence[Any], owner: object = None, speculative: bool = False) -> Future[PassResult]:
         future: Future[PassResult] = Future()
         if not clouds:
             future.set_result(PassResult([], 0.0, 0.0, 0))
@@ -144,7 +156,7 @@ class DeviceQueue:
             if not self._started:
                 self._started = True
                 self._thread.start()
-            self._pending.append(_Submission(network, clouds, owner, future))
+            self._pending.append(_Submission(network, clouds, owner, future, speculative))
             self._cond.notify()
         return future
 
@@ -163,21 +175,32 @@ class DeviceQueue:
                 sub.future.set_exception(error)
 
     def _take(self) -> list[_Submission] | None:
-        """The next pass's submissions (None once closed): the oldest, then others of the same
-        network and other owners, within the pass's bounds."""
+        """The next pass's submissions (None once closed): the oldest (speculative ones only when
+        nothing else waits), then others of the same network and other owners, within the pass's
+        bounds."""
         with self._cond:
             while not self._pending and self._closed is None:
                 self._cond.wait()
             if self._closed is not None:
                 return None
+            # Cancelled before they ran (unneeded speculative passes): dropped, not counted as waiting.
+            self._pending = deque(sub for sub in self._pending if not sub.future.cancelled())
+            if not self._pending:
+                return []
             if self.batch_wait_ms > 0 and len(self._pending) == 1:
                 self._cond.wait(self.batch_wait_ms / 1e3)
-            first = self._pending.popleft()
+            first = next((sub for sub in self._pending if not sub.speculative), self._pending[0])
+            self._pending.remove(first)
             taken, owners, points = [first], {id(first.owner)}, first.points
             for sub in list(self._pending):
                 if len(owners) >= self.max_batch:
                     break
-                if sub.network != first.network or id(sub.owner) in owners or points + sub.points > self.max_points:
+                if (
+                    sub.network != first.network
+                    or sub.speculative != first.speculative
+                    or id(sub.owner) in owners
+                    or points + sub.points > self.max_points
+                ):
                     continue
                 self._pending.remove(sub)
                 taken.append(sub)
@@ -239,6 +262,11 @@ class SearchThreads:
         if pool is not None:
             pool.shutdown(wait=False)
 
+    @property
+    def alone(self) -> bool:
+        """Whether at most one request is being solved now."""
+        return self._solving <= 1
+
     @contextlib.contextmanager
     def solving(self) -> Iterator[None]:
         """Count one request's solve while it runs (`map` looks at how many there are)."""
@@ -250,13 +278,14 @@ class SearchThreads:
             with self._lock:
                 self._solving -= 1
 
-    def map(self, fn: Callable[[Any], T], items: Sequence[Any]) -> list[T]:
+    def map(self, fn: Callable[[Any], T], items: Sequence[Any], serial: bool = False) -> list[T]:
         """`fn` of each item, results in order: in the search threads while one request is being
-        solved, else in the caller's thread. Alone, a request's searches take both cores; beside
-        another request, each keeps to its own solve thread, as more busy threads than cores only
-        add GIL contention (docs/benchmarks.md, "Where a request's time goes"). The first error is
-        raised once every call has ended (none is left running behind the caller's back)."""
-        if self.count <= 1 or len(items) <= 1 or self._solving > 1:
+        solved (and not `serial`), else in the caller's thread. Alone, a request's searches take
+        both cores; beside another request, or beside its own speculative passes, each keeps to
+        one thread, as more busy threads than cores only add GIL contention (docs/benchmarks.md,
+        "Where a request's time goes"). The first error is raised once every call has ended (none
+        is left running behind the caller's back)."""
+        if serial or self.count <= 1 or len(items) <= 1 or not self.alone:
             return [fn(item) for item in items]
         with self._lock:
             if self._pool is None:

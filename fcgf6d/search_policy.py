@@ -56,7 +56,19 @@ from fcgf6d.instances import accepts, choose_instances, rescored
 from fcgf6d.passes import NetworkFn, PassResult, PassSlot, SearchThreads, split_passes
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search import ObjectSearch, pose_result
-from fcgf6d.search_rounds import Box, Plan, Region, SearchRequest, box_plan, poses_of, proposal_plan, run_plans
+from fcgf6d.search_rounds import (
+    Box,
+    Plan,
+    Region,
+    SearchRequest,
+    box_plan,
+    cancel_prefetched,
+    poses_of,
+    prefetch,
+    proposal_lookahead,
+    proposal_plan,
+    run_plans,
+)
 
 __all__ = ["Region", "SearchPolicy"]
 
@@ -96,8 +108,14 @@ class SearchPolicy:
         self.outline_for_report = not self.outline and reported is not None and "outline_continuity" in reported[0].feature_names
         self.threads = SearchThreads(cfg.solve_threads)
 
-    def submit(self, request: SearchRequest, clouds: Sequence[Any]) -> Future[PassResult]:
-        return self.threads.passes.submit(self.network, clouds, owner=request)
+    def submit(self, request: SearchRequest, clouds: Sequence[Any], speculative: bool = False) -> Future[PassResult]:
+        return self.threads.passes.submit(self.network, clouds, owner=request, speculative=speculative)
+
+    def prefetches(self) -> bool:
+        """Whether a request sends the crops its proposal plans will probably ask for ahead
+        (`fcgf6d.search_rounds.prefetch`): with `prefetch_proposals`, passes that run aside, and
+        the request alone (beside another one the device has its passes to run)."""
+        return self.cfg.prefetch_proposals and self.threads.passes.runs_aside and self.threads.alone
 
     def submit_in_passes(self, request: SearchRequest, clouds: Sequence[Any]) -> list[PassSlot]:
         """`clouds` submitted in `crop_passes` consecutive passes of about equal size: each
@@ -198,17 +216,22 @@ class SearchPolicy:
             wanted = boxes if proposals is None else [p.bbox for p in proposals[:1]]
             firsts.append((entry, boxes, proposals, crops_of(scene, entry.id, wanted)))
         features = self._first_features(request, scene_feats, firsts)
-        found = self.threads.map(lambda f: self._first_regions(request, f[0], f[1], f[2], f[3], features), firsts)
-        plans: list[Plan] = []
-        for (entry, _, proposals, _), regions in zip(firsts, found):
-            request.regions[entry.id] = regions
-            if proposals is not None:
-                request.proposal_objects.append(entry.id)
-                plans.append(proposal_plan(self, request, entry, proposals))
-            elif scene.crop_source is not None:
-                plans.extend(box_plan(self, request, region) for region in regions if region.crop is not None)
-        self.exclude(request)
-        run_plans(self, request, plans)
+        try:
+            if scene.crop_source is not None:
+                prefetch(self, request, [proposal_lookahead(self, entry, p, 1) for entry, _, p, _ in firsts if p is not None])
+            found = self.threads.map(lambda f: self._first_regions(request, f[0], f[1], f[2], f[3], features), firsts, request.speculating)
+            plans: list[Plan] = []
+            for (entry, _, proposals, _), regions in zip(firsts, found):
+                request.regions[entry.id] = regions
+                if proposals is not None:
+                    request.proposal_objects.append(entry.id)
+                    plans.append(proposal_plan(self, request, entry, proposals))
+                elif scene.crop_source is not None:
+                    plans.extend(box_plan(self, request, region) for region in regions if region.crop is not None)
+            self.exclude(request)
+            run_plans(self, request, plans)
+        finally:
+            cancel_prefetched(request)
         return request.regions
 
     def exclude(self, request: SearchRequest) -> None:

@@ -384,6 +384,52 @@ def test_the_device_thread_and_the_search_pool_change_no_answer(bundle, fresh_fr
     assert checked >= 8
 
 
+class CountingPasses:
+    """The device thread, counting what each solve submits to it."""
+
+    runs_aside = True
+
+    def __init__(self, queue) -> None:
+        self.queue, self.plain, self.speculative = queue, 0, []
+
+    def submit(self, network, clouds, owner=None, speculative=False):
+        future = self.queue.submit(network, clouds, owner, speculative)
+        if speculative:
+            self.speculative.append(future)
+        else:
+            self.plain += 1
+        return future
+
+
+def test_proposal_crops_sent_ahead_change_no_answer_and_replace_the_rounds_own_passes(bundle, fresh_frames) -> None:
+    """Box-free on the device thread, the next proposal crop of each unsettled object goes
+    through a speculative pass while the round searches: the answers are those of the search
+    without it, and the later rounds take their crops from those passes instead of their own."""
+    from fcgf6d.passes import DeviceQueue
+
+    queue = DeviceQueue(torch_threads=1)
+    counts, answers = [], []
+    for ahead in (False, True):
+        estimator = PoseEstimator(bundle, EstimatorConfig(prefetch_proposals=ahead))
+        passes = CountingPasses(queue)
+        estimator.use_threads(passes)
+        frame = fresh_frames[0]
+        answers.append(estimator.estimate(Frame(frame.rgb, frame.depth_mm, np.asarray(frame.K), 1.0), objects=[1, 5, 8, 9]))
+        counts.append(passes)
+    queue.close()
+    without, with_ahead = answers
+    assert [(p.object_id, p.instance) for p in without.poses] == [(p.object_id, p.instance) for p in with_ahead.poses]
+    assert without.not_found == with_ahead.not_found
+    for a, b in zip(without.poses, with_ahead.poses):
+        assert abs(a.confidence - b.confidence) < 1e-4
+        np.testing.assert_allclose(a.R, b.R, atol=1e-5)
+        np.testing.assert_allclose(a.t, b.t, atol=1e-2)
+    assert not counts[0].speculative
+    ran = [f for f in counts[1].speculative if f.done() and not f.cancelled()]
+    assert ran and counts[1].plain < counts[0].plain  # later rounds used the passes sent ahead
+    assert with_ahead.timings_ms["proposal_crops"] > 0
+
+
 def test_the_estimator_defaults_are_productions() -> None:
     """One place per default: production's manifest sets nothing that `EstimatorConfig` does not
     already default to, and publishing records only what differs from the defaults."""

@@ -66,6 +66,26 @@ def test_waiting_passes_of_different_requests_go_through_together_and_each_gets_
     queue.close()
 
 
+def test_a_speculative_pass_waits_behind_every_other_and_a_cancelled_one_never_runs() -> None:
+    network = Network(hold_first=True)
+    queue = DeviceQueue(max_batch=4)
+    first = queue.submit(network, [cloud(2, 1)], owner="a")
+    assert network.started.wait(10)
+    ahead = queue.submit(network, [cloud(2, 2)], owner="a", speculative=True)
+    withdrawn = queue.submit(network, [cloud(2, 3)], owner="c", speculative=True)
+    later = queue.submit(network, [cloud(2, 4)], owner="b")
+    assert len(queue) == 3 and withdrawn.cancel()
+    network.release.set()
+    for future in (first, ahead, later):
+        future.result(10)
+    # b's pass, submitted last, goes first and alone (a speculative pass joins no other kind);
+    # the withdrawn one never reaches the network.
+    assert network.passes == [[1], [4], [2]]
+    assert withdrawn.cancelled() and len(queue) == 0
+    assert queue.runs_aside and not InlinePasses.runs_aside
+    queue.close()
+
+
 def test_a_failed_pass_fails_only_its_requests_and_the_thread_goes_on() -> None:
     queue = DeviceQueue()
     good = Network()
