@@ -308,6 +308,37 @@ def test_refit_batch_refits_each_pose_as_if_alone(ape_points, pose) -> None:
         refit_batch(s, d, rots[0], transs[0], 4.0, iterations=5)
 
 
+@pytest.mark.parametrize("inlier_ratio", [0.1, 0.3])
+def test_lazy_refits_keep_the_poses_of_refitting_every_candidate(ape_points, pose, inlier_ratio: float) -> None:
+    # register_hypotheses refits the first 1.5 x hypotheses candidates, the rest only when too
+    # few are ok and distinct: the same poses as refitting all of RANSAC's candidates at once.
+    # Both cases need the second batch: at 0.1 it finds its 8 there, at 0.3 fewer than 8 at all.
+    src, _ = ape_points
+    R, t = pose
+    dst, pairs, _ = _correspondences(src, R, t, 600, inlier_ratio, 0.5, seed=4)
+    cfg = RegistrationConfig(hypotheses=8, max_iterations=1500)
+    s, d = src[pairs[:, 0]], dst[pairs[:, 1]]
+    found = ransac_torch(torch.as_tensor(s, dtype=torch.float32), torch.as_tensor(d, dtype=torch.float32), cfg)
+    starts_R, starts_t = found.candidates_R.double().numpy(), found.candidates_t.double().numpy()
+    assert len(starts_R) > 12
+    rots, transs, inliers = refit_batch(s, d, starts_R, starts_t, cfg.inlier_distance_mm, cfg.refit_iterations)
+    expected: list[tuple[np.ndarray, np.ndarray]] = []
+    needed = 0  # candidates looked at until the 8th pose (or all of them)
+    for rot, trans, inlier in zip(rots, transs, inliers):
+        if len(expected) == 8:
+            break
+        needed += 1
+        distinct = all(np.max(np.linalg.norm(s @ (rot - r).T + (trans - tt), axis=1)) >= cfg.inlier_distance_mm for r, tt in expected)
+        if inlier.sum() >= cfg.min_inliers and distinct:
+            expected.append((rot, trans))
+    got = register_hypotheses(src, dst, pairs, cfg)
+    assert len(got) == len(expected) >= 1
+    for reg, (rot, trans) in zip(got, expected):
+        np.testing.assert_allclose(reg.R, rot, atol=1e-12)
+        np.testing.assert_allclose(reg.t, trans, atol=1e-9)
+    assert needed > 12  # the first batch of refits did not suffice
+
+
 def test_weighted_moments_match_direct_sums() -> None:
     g = torch.Generator().manual_seed(1)
     src, dst = torch.randn(50, 3, generator=g, dtype=torch.float64), torch.randn(50, 3, generator=g, dtype=torch.float64)

@@ -201,24 +201,29 @@ def register_hypotheses(
     if count == 0:
         return [failed_registration(cfg.backend, iterations)]
 
-    rots, transs, inliers = refit_batch(
-        src64,
-        dst64,
-        np.stack([r for r, _ in starts]),
-        np.stack([t for _, t in starts]),
-        cfg.inlier_distance_mm,
-        cfg.refit_iterations,
-    )
+    start_rots, start_transs = np.stack([r for r, _ in starts]), np.stack([t for _, t in starts])
     # Two poses are one when they move every corresponded object point to within the inlier
     # distance of each other; top-k matching repeats each object point k times, once suffices.
     distinct_src = src64[np.unique(pairs_np[:, 0], return_index=True)[1]]
     results: list[Registration] = []
-    for rot, trans, inlier in zip(rots, transs, inliers):
-        if len(results) == cfg.hypotheses:
-            break
-        reg = _registration(src64, dst64, rot, trans, inlier, cfg, iterations)
-        if reg.ok and not any(_same_pose(distinct_src, reg, kept, cfg.inlier_distance_mm) for kept in results):
-            results.append(reg)
+    # The candidates are refit lazily, in cost order: the first 1.5 x `hypotheses` at once, the
+    # rest only when too few of those are ok and distinct. With 8 hypotheses from a pool of 32,
+    # 61 of 68 searches of 3 box-free frames had their 8 within the first 12 (docs/benchmarks.md);
+    # each pose's refit is its own (tests/test_registration.py), so the poses are the same.
+    done = 0
+    for stop in (min(len(starts), cfg.hypotheses + cfg.hypotheses // 2), len(starts)):
+        if done >= stop or len(results) == cfg.hypotheses:
+            continue
+        rots, transs, inliers = refit_batch(
+            src64, dst64, start_rots[done:stop], start_transs[done:stop], cfg.inlier_distance_mm, cfg.refit_iterations
+        )
+        done = stop
+        for rot, trans, inlier in zip(rots, transs, inliers):
+            if len(results) == cfg.hypotheses:
+                break
+            reg = _registration(src64, dst64, rot, trans, inlier, cfg, iterations)
+            if reg.ok and not any(_same_pose(distinct_src, reg, kept, cfg.inlier_distance_mm) for kept in results):
+                results.append(reg)
     return results or [failed_registration(cfg.backend, iterations)]
 
 
