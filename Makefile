@@ -33,13 +33,14 @@ lint: .venv/.installed
 	$(PY) -m ruff format --check .
 	$(PY) -m mypy
 
-# Every tier: unit, model, server, deploy, onboard (and slow).
+# Every tier: unit, model, server, deploy, onboard (and slow), in two pytest-xdist workers (one per
+# core: about half the time of one process, docs/benchmarks.md "Tests").
 test: .venv/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2
 
-# The unit tier only: under a minute on the 2-core development machine.
+# The unit tier only, in two workers: under a minute on the 2-core development machine.
 test-fast: .venv/.installed
-	$(PY) -m pytest -q -m "unit and not slow"
+	$(PY) -m pytest -q -n 2 -m "unit and not slow"
 
 serve: .venv/.installed
 	$(PY) -m service --host $(HOST) --port $(PORT) $(if $(MODEL),--model $(MODEL)) $(if $(STORE),--model-store $(STORE))
