@@ -273,9 +273,19 @@ class PoseEstimator:
         ):
             if not runs:
                 timings.pop(stage)
-        if unboxed:
-            timings = {"proposals": scene.timings_ms.get("proposals", 0.0), **timings}
         return poses, not_found, timings
+
+    @staticmethod
+    def stage_timings(scene: PreparedScene | None, solved: Mapping[str, float] | None = None) -> dict[str, float]:
+        """A request's stage timings in ms, the one place they are put together: `prepare`'s
+        (preprocess, and proposals where they ran) then `solve`'s (`solved`), in
+        `ESTIMATE_STAGES` order; "preprocess", "network" and "registration" are always there (0
+        where nothing ran: no scene, or none solved)."""
+        prepared = scene.timings_ms if scene is not None else {}
+        timings = {"preprocess": prepared.get("preprocess", 0.0)}
+        if "proposals" in prepared:
+            timings["proposals"] = prepared["proposals"]
+        return {**timings, "network": 0.0, "registration": 0.0, **(solved or {})}
 
     @property
     def fallback_crops(self) -> int:
@@ -301,8 +311,8 @@ class PoseEstimator:
         """request + prepare + solve for one frame (the network passes through the policy's
         passes); `kwargs` are `request`'s."""
         scene = self.prepare(frame, self.request(**kwargs))
-        poses, not_found, timings = self.solve(scene)
-        timings = {"preprocess": scene.timings_ms["preprocess"], "network": 0.0, **timings}
+        poses, not_found, solved = self.solve(scene)
+        timings = self.stage_timings(scene, solved)
         for extra in ("queue", "batch_size"):
             timings.pop(extra, None)
         timings["total"] = sum(timings.values())

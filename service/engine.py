@@ -258,22 +258,21 @@ class Engine:
         meanwhile) in `frame`; raises 503 when the engine is not running and `Cancelled` once
         `cancel` is set (checked between stages and objects)."""
         cancel = cancel if cancel is not None else threading.Event()
-        nothing = {"preprocess": 0.0, "network": 0.0, "registration": 0.0}
+        stage_timings = model.estimator.stage_timings
         if not np.any(frame.depth):
             # Nothing measured: every object is "not found"; the network has nothing to look at.
-            return EstimateOutcome(model, [], request.ids, nothing)
+            return EstimateOutcome(model, [], request.ids, stage_timings(None))
         scene = await self.run_cpu(_unless_cancelled, cancel, model.estimator.prepare, frame, request)
         if scene.network_points < MIN_SCENE_POINTS:  # e.g. everything beyond max_depth_mm
-            return EstimateOutcome(model, [], request.ids, {**nothing, "preprocess": scene.timings_ms.get("preprocess", 0.0)})
+            return EstimateOutcome(model, [], request.ids, stage_timings(scene))
         if not self._running:
             raise not_ready("the engine is not running (starting or shutting down)")
         # The solve sends its clouds to the device thread (self.device) and searches each object
         # as its pass comes back; the model it was prepared with answers, whatever swapped meanwhile.
-        poses, not_found, timings = await self.run_cpu(
+        poses, not_found, solved = await self.run_cpu(
             _unless_cancelled, cancel, model.estimator.solve, scene, None, request, should_stop=cancel.is_set
         )
-        timings = {"preprocess": scene.timings_ms.get("preprocess", 0.0), "network": 0.0, **timings}
-        return EstimateOutcome(model, poses, not_found, timings)  # solve sorts both
+        return EstimateOutcome(model, poses, not_found, stage_timings(scene, solved))  # solve sorts both
 
     def _on_pass(self, requests: int, pass_ms: float, waiting: int) -> None:
         """After each network pass (in the device thread): its batch size and the queue left."""

@@ -323,8 +323,10 @@ def test_objects_without_a_box_are_searched_around_their_proposals(scene) -> Non
     assert [c.object_id for c in mixed.crops] == [twice, other]  # the box crop first, then the best proposal
     assert mixed.crops[0].bbox == det.bbox
     feats = SceneFeatures(whole=torch.zeros((0, FEATURE_DIM)), crops=[oracle(c) for c in mixed.crops])
-    poses, not_found, timings = estimator.solve(mixed, feats)
-    assert "proposals" in timings and "proposal_crops" in timings
+    poses, not_found, solved = estimator.solve(mixed, feats)
+    timings = estimator.stage_timings(mixed, solved)
+    assert "proposal_crops" in solved and "proposals" not in solved  # prepare timed the proposals
+    assert list(timings)[:3] == ["preprocess", "proposals", "network"] and timings["proposals"] > 0
     found = {p.object_id: p for p in poses}
     assert twice in found and _errors([found[twice]], frame, bundle, twice)[0] < 0.1 * bundle.objects[twice].diameter_mm
     assert other in found or other in not_found
