@@ -130,7 +130,8 @@ class SearchRequest:
     # often the rounds, the exclusion and the choice ask; the pose is kept so its id stays its own.
     reported_poses: dict[int, tuple[PoseResult, PoseResult]] = field(default_factory=dict)
     first_passes: list[Future[PassResult]] = field(default_factory=list)  # round 0's, in submission order
-    prefetched: dict[tuple[int, Box, tuple[float, ...]], Prefetched] = field(default_factory=dict)  # CropAhead.key ->
+    # The crops sent ahead (`prefetch`) that no round has taken yet, by `CropAhead.key`.
+    prefetched: dict[tuple[int, Box, tuple[float, ...]], Prefetched] = field(default_factory=dict)
     # Once it sends passes ahead, the request searches in one thread: the device thread takes the other core.
     speculating: bool = False
 
