@@ -22,6 +22,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar
 
@@ -278,24 +279,45 @@ class SearchThreads:
             with self._lock:
                 self._solving -= 1
 
-    def map(self, fn: Callable[[Any], T], items: Sequence[Any], serial: bool = False) -> list[T]:
+    def map(self, fn: Callable[[Any], T], items: Sequence[Any], serial: bool = False, after: Sequence[Future[Any]] = ()) -> list[T]:
         """`fn` of each item, results in order: in the search threads while one request is being
         solved (and not `serial`), else in the caller's thread. Alone, a request's searches take
         both cores; beside another request, or beside its own speculative passes, each keeps to
         one thread, as more busy threads than cores only add GIL contention (docs/benchmarks.md,
-        "Where a request's time goes"). The first error is raised once every call has ended (none
-        is left running behind the caller's back)."""
+        "Where a request's time goes"). With `after` (the passes the items wait for), one thread
+        starts at once and the others only once those are done: while the device thread runs a
+        pass it takes a core of its own. The first error is raised once every call has ended
+        (none is left running behind the caller's back)."""
         if serial or self.count <= 1 or len(items) <= 1 or not self.alone:
             return [fn(item) for item in items]
         with self._lock:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.count, "pose-search", self._initializer)
             pool = self._pool
-        futures = [pool.submit(fn, item) for item in items]
-        errors = [f.exception() for f in futures]
+        results: list[Any] = [None] * len(items)
+        errors: list[BaseException | None] = [None] * len(items)
+        taken = iter(range(len(items)))
+        take = threading.Lock()
+
+        def worker(first: bool) -> None:
+            if not first and after:
+                futures_wait(after)
+            while True:
+                with take:
+                    i = next(taken, None)
+                if i is None:
+                    return
+                try:
+                    results[i] = fn(items[i])
+                except BaseException as exc:  # noqa: BLE001 - raised in the caller once all have ended
+                    errors[i] = exc
+
+        workers = [pool.submit(worker, k == 0) for k in range(min(self.count, len(items)))]
+        for w in workers:
+            w.result()
         if error := next((e for e in errors if e is not None), None):
             raise error
-        return [f.result() for f in futures]
+        return results
 
 
 def split_passes(items: list[int], sizes: list[int], parts: int) -> list[list[int]]:

@@ -118,11 +118,13 @@ class SearchPolicy:
         return self.cfg.prefetch_proposals and self.threads.passes.runs_aside and self.threads.alone
 
     def submit_in_passes(self, request: SearchRequest, clouds: Sequence[Any]) -> list[PassSlot]:
-        """`clouds` submitted in `crop_passes` consecutive passes of about equal size: each
-        cloud's slot (its pass, its place in it, its share of the pass's voxels), in order."""
+        """`clouds` submitted in `crop_passes` consecutive passes of about equal size (in one
+        beside other requests: their passes fill the device, and more, smaller passes batch
+        less), each cloud's slot (its pass, its place in it, its share of the pass's voxels), in order."""
         slots: list[PassSlot] = []
         sizes = [len(c.coords) for c in clouds]
-        for group in split_passes(list(range(len(clouds))), sizes, self.cfg.crop_passes):
+        parts = self.cfg.crop_passes if self.threads.alone else 1
+        for group in split_passes(list(range(len(clouds))), sizes, parts):
             future = self.submit(request, [clouds[i] for i in group])
             voxels = sum(sizes[i] for i in group)
             slots += [PassSlot(future, n, sizes[i] / voxels) for n, i in enumerate(group)]
@@ -219,7 +221,9 @@ class SearchPolicy:
         try:
             if scene.crop_source is not None:
                 prefetch(self, request, [proposal_lookahead(self, entry, p, 1) for entry, _, p, _ in firsts if p is not None])
-            found = self.threads.map(lambda f: self._first_regions(request, f[0], f[1], f[2], f[3], features), firsts, request.speculating)
+            found = self.threads.map(
+                lambda f: self._first_regions(request, f[0], f[1], f[2], f[3], features), firsts, request.speculating, request.first_passes
+            )
             plans: list[Plan] = []
             for (entry, _, proposals, _), regions in zip(firsts, found):
                 request.regions[entry.id] = regions

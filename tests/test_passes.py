@@ -86,6 +86,32 @@ def test_a_speculative_pass_waits_behind_every_other_and_a_cancelled_one_never_r
     queue.close()
 
 
+def test_search_threads_wait_for_the_passes_before_a_second_one_joins() -> None:
+    """With `after`, one search thread works while those passes run (the device thread has the
+    other core); the second joins once they are done; results come back in order."""
+    import time
+    from concurrent.futures import Future
+
+    from fcgf6d.passes import SearchThreads
+
+    threads = SearchThreads(2)
+    running_pass: Future = Future()
+    seen: list[tuple[int, int, bool]] = []
+
+    def search(i: int) -> int:
+        seen.append((i, threading.get_ident(), running_pass.done()))
+        if i == 1:
+            running_pass.set_result(None)  # the pass is back while the first thread searches
+        time.sleep(0.05)
+        return 10 * i
+
+    with threads.solving():
+        assert threads.map(search, list(range(8)), after=[running_pass]) == [10 * i for i in range(8)]
+    first_thread = {ident for i, ident, done in seen if i == 0}
+    assert {ident for _, ident, done in seen if not done} == first_thread  # alone until the pass was back
+    assert len({ident for _, ident, _ in seen}) == 2  # then both threads searched
+
+
 def test_a_failed_pass_fails_only_its_requests_and_the_thread_goes_on() -> None:
     queue = DeviceQueue()
     good = Network()
