@@ -53,10 +53,10 @@ class EstimatorConfig(BaseModel):
     # Searches run at once in threads (matching, RANSAC and verification of one region each),
     # beside the network passes of the device thread (docs/ARCHITECTURE.md, "One request").
     solve_threads: int = Field(2, ge=1, le=64)
-    # A round's crops go through the network in this many consecutive passes, so that the
-    # searches of the first overlap the pass of the rest; one search thread works while a pass
-    # runs, the others join once the passes are back (`SearchThreads.map`'s `after`; docs/benchmarks.md,
-    # "Round 0 in three passes").
+    # While a request is alone, a round's crops go through the network in this many consecutive
+    # passes, so that the searches of the first overlap the pass of the rest; one search thread
+    # works while a pass runs, the others join once the passes are back (`SearchThreads.map`'s
+    # `after`; docs/benchmarks.md, "Round 0 in three passes"). Beside another request: one pass.
     crop_passes: int = Field(3, ge=1, le=16)
     # Alone on a device thread, a request sends the next proposal crop of each unsettled object
     # ahead, as a pass the device runs only when idle (`fcgf6d.search_rounds`, module doc).

@@ -121,6 +121,8 @@ class DeviceQueue:
         on_pass: called after each pass with (requests served, pass wall ms, submissions waiting).
     """
 
+    runs_aside = True
+
     def __init__(
         self,
         max_points: int = EstimatorConfig.model_fields["network_pass_points"].default,
@@ -131,7 +133,6 @@ class DeviceQueue:
         on_pass: Callable[[int, float, int], None] | None = None,
         name: str = "pose-device",
     ) -> None:
-        self.runs_aside = True
         self.max_points, self.max_batch, self.batch_wait_ms = max_points, max_batch, batch_wait_ms
         self._initializer, self._on_pass, self._torch_threads = initializer, on_pass, torch_threads
         self._pending: deque[_Submission] = deque()

@@ -212,7 +212,9 @@ def register_hypotheses(
     # each pose's refit is its own (tests/test_registration.py), so the poses are the same.
     done = 0
     for stop in (min(len(starts), cfg.hypotheses + cfg.hypotheses // 2), len(starts)):
-        if done >= stop or len(results) == cfg.hypotheses:
+        if len(results) == cfg.hypotheses:
+            break
+        if stop <= done:  # the first batch already held every candidate
             continue
         rots, transs, inliers = refit_batch(
             src64, dst64, start_rots[done:stop], start_transs[done:stop], cfg.inlier_distance_mm, cfg.refit_iterations
