@@ -77,6 +77,48 @@ def test_layout_objects_rest_on_the_table(catalogue) -> None:
         np.testing.assert_allclose(inst.obj.vertices @ inst.R_wo.T + inst.t_wo, v, atol=1e-2)
 
 
+def test_heaped_objects_rest_on_each_other_and_no_deeper_than_a_cell(catalogue) -> None:
+    """`pile_prob` 1: every object lies on the table or on another, its lowest point touching, and
+    none sinks into another by more than the height map's cells; with `bin_prob` 1 a box holds
+    them. The other configurations draw no heap randomness (their scenes stay as they were)."""
+    from training.synth.layout import HEAP_CELL_MM
+
+    cfg = LayoutConfig(objects_per_scene=(5, 5), free_rotation_prob=1.0, pile_prob=1.0, bin_prob=1.0)
+    stacked = 0
+    for seed in range(4):
+        layout = sample_layout(catalogue, cfg, np.random.default_rng(seed))
+        assert len(layout.instances) >= 5  # five objects, one perhaps twice
+        # The 4 walls of the bin are solid-coloured boxes that are not instances.
+        walls = [p for p in layout.parts if p.solid is not None and np.ptp(p.vertices_w[:, 2]) >= 60.0 and p.vertices_w[:, 2].min() == 0.0]
+        assert len(walls) >= 4
+        surfaces = []
+        for inst in layout.instances:
+            part = layout.parts[inst.part]
+            np.testing.assert_allclose(inst.obj.vertices @ inst.R_wo.T + inst.t_wo, part.vertices_w, atol=1e-2)
+            surfaces.append(part.vertices_w.astype(np.float64))
+        rims = []
+        for wall in walls:  # each wall's top face, sampled every 2 mm
+            lo, hi = wall.vertices_w.min(0), wall.vertices_w.max(0)
+            gx, gy = np.meshgrid(np.arange(lo[0], hi[0], 2.0), np.arange(lo[1], hi[1], 2.0))
+            rims.append(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, hi[2])]))
+        for k, v in enumerate(surfaces):
+            if v[:, 2].min() < 1.0:
+                assert v[:, 2].min() >= -1e-3
+                continue  # on the table
+            stacked += 1
+            # Resting on something: an earlier object or a bin's rim is within a few cells of it.
+            support = np.concatenate([*surfaces[:k], *rims])
+            assert cKDTree(support).query(v)[0].min() < 3 * HEAP_CELL_MM
+        # No object's vertices lie deep inside the earlier objects' columns: the surfaces touch, they do not cross.
+        for k, v in enumerate(surfaces[1:], start=1):
+            for w in surfaces[:k]:
+                inside = (np.abs(v[:, 0] - w[:, 0].mean()) < 5) & (np.abs(v[:, 1] - w[:, 1].mean()) < 5)
+                assert not inside.any() or v[inside, 2].min() >= w[:, 2].max() - 3 * HEAP_CELL_MM
+    assert stacked >= 2
+    spread = sample_layout(catalogue, LayoutConfig(objects_per_scene=(5, 5), free_rotation_prob=1.0), np.random.default_rng(0))
+    assert all(spread.parts[i.part].vertices_w[:, 2].min() == pytest.approx(0.0, abs=1e-3) for i in spread.instances)
+
+
 def test_procedural_texture_tiles_seamlessly() -> None:
     tex = procedural_texture(np.random.default_rng(0), 64)
     assert tex.shape == (64, 64, 3) and tex.min() >= 0 and tex.max() <= 1

@@ -66,6 +66,12 @@ class LayoutConfig(_Strict):
     overlap_slack_mm: float = Field(10.0, ge=0, description="footprints may overlap this much")
     tilt_max_deg: float = Field(15.0, ge=0, le=90)
     free_rotation_prob: float = Field(0.25, ge=0, le=1, description="uniform random rotation instead of upright")
+    # A heap instead of a spread: the objects drop one after another around the table's centre and
+    # rest on what they first touch (the table, earlier objects, a bin's rim), as in a bin.
+    pile_prob: float = Field(0.0, ge=0, le=1, description="chance that a scene's objects are heaped rather than spread")
+    pile_radius_mm: Range = Field((100.0, 200.0), description="objects drop within this radius of the heap's centre")
+    bin_prob: float = Field(0.0, ge=0, le=1, description="chance that a heap lies in an open box")
+    bin_height_mm: Range = Field((60.0, 180.0), description="height of the box's walls")
     distractor_size_mm: Range = (25.0, 150.0)
     table_size_mm: Range = (700.0, 1600.0)
     table_height_mm: Range = (650.0, 800.0)

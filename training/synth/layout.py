@@ -206,13 +206,126 @@ def _room(rng: np.random.Generator, cfg: LayoutConfig, reach_mm: float) -> list[
     return parts
 
 
+def _object_part(obj: ObjectModel, R: np.ndarray, t: np.ndarray, instances: list[Instance], parts: list[Part]) -> None:
+    """Append `obj` posed by (R, t) (model -> world) as the next instance and part."""
+    instances.append(Instance(obj.id, obj, R, t, part=len(parts)))
+    parts.append(
+        Part(
+            (np.einsum("ij,vj->vi", R, obj.vertices.astype(np.float64)) + t).astype(np.float32),
+            obj.faces,
+            normals_w=np.einsum("ij,vj->vi", R, obj.vertex_normals).astype(np.float32),
+            obj=obj,
+            instance=len(instances) - 1,
+        )
+    )
+
+
+def _spread(objects: list[ObjectModel], cfg: LayoutConfig, rng: np.random.Generator, layout: _Building) -> None:
+    """Each object rests on the table by its lowest vertex, footprints apart (by the slack)."""
+    radius = rng.uniform(*cfg.placement_radius_mm)
+    layout.distractor_radius = radius * cfg.distractor_radius_factor
+    for obj in objects:
+        R = _object_rotation(rng, cfg)
+        v = np.einsum("ij,vj->vi", R, obj.vertices.astype(np.float64))
+        lo, hi = v.min(0), v.max(0)
+        centre_xy = (lo[:2] + hi[:2]) / 2
+        footprint = float(np.linalg.norm(v[:, :2] - centre_xy, axis=1).max())
+        xy = _place(footprint, radius, layout.placed, cfg.overlap_slack_mm, rng)
+        if xy is None:
+            continue
+        layout.placed.append((xy, footprint))
+        _object_part(obj, R, np.array([xy[0] - centre_xy[0], xy[1] - centre_xy[1], -lo[2]]), layout.instances, layout.parts)
+        layout.keep_out.append([*xy, (hi[2] - lo[2]) / 2, float(np.linalg.norm(hi - lo)) / 2])
+
+
+HEAP_CELL_MM = 4.0
+HEAP_DROPS = 16  # drop points tried per object
+
+
+def _surface_points(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V + F, 3) a mesh's vertices and face centroids: dense enough for a 4 mm height map."""
+    return np.concatenate([vertices, vertices[faces].mean(1)])
+
+
+def _heap(objects: list[ObjectModel], cfg: LayoutConfig, rng: np.random.Generator, layout: _Building) -> None:
+    """The objects drop one after another within `pile_radius_mm` of the origin, each coming to rest
+    where its lowest point first touches what lies below (the table, earlier objects, a bin's
+    rim) on a height map of `HEAP_CELL_MM` cells, at the lowest of `HEAP_DROPS` drop points. No physics: a heap as a bin holds it, objects
+    leaning on each other, not a stable stack. With `bin_prob` the heap lies in an open box."""
+    pile_radius = rng.uniform(*cfg.pile_radius_mm)
+    reach = pile_radius + max(float(np.linalg.norm(o.vertices, axis=1).max()) for o in objects) + 80.0
+    size = int(np.ceil(2 * reach / HEAP_CELL_MM))
+    heights = np.zeros((size, size), np.float32)
+
+    def cells(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ij = np.clip(np.floor((points[:, :2] + reach) / HEAP_CELL_MM).astype(np.int64), 0, size - 1)
+        return ij[:, 0], ij[:, 1]
+
+    def lay(points: np.ndarray) -> None:
+        np.maximum.at(heights, cells(points), points[:, 2].astype(np.float32))
+
+    outer = pile_radius + 60.0
+    if rng.random() < cfg.bin_prob:
+        inner, wall, thick = pile_radius + rng.uniform(20.0, 60.0), rng.uniform(*cfg.bin_height_mm), 8.0
+        outer = inner + thick
+        colour = _random_colour(rng)
+        o3d = open3d()
+        for sx, sy, x0, y0 in (
+            (2 * outer, thick, -outer, -outer),
+            (2 * outer, thick, -outer, inner),
+            (thick, 2 * inner, -outer, -inner),
+            (thick, 2 * inner, inner, -inner),
+        ):
+            v, f = _mesh_arrays(o3d.geometry.TriangleMesh.create_box(sx, sy, wall))
+            v = v + [x0, y0, 0.0]
+            layout.parts.append(Part(v.astype(np.float32), f, solid=colour))
+            gx, gy = np.meshgrid(np.arange(x0, x0 + sx + 1e-6, HEAP_CELL_MM / 2), np.arange(y0, y0 + sy + 1e-6, HEAP_CELL_MM / 2))
+            lay(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, wall)]))
+        layout.keep_out.append([0.0, 0.0, wall / 2, float(np.hypot(outer, wall / 2))])
+    for obj in objects:
+        R = _object_rotation(rng, cfg)
+        surface = _surface_points(np.einsum("ij,vj->vi", R, obj.vertices.astype(np.float64)), obj.faces)
+        lo, hi = surface.min(0), surface.max(0)
+        # Of a few drop points it settles at the lowest (it slides into a gap rather than topping a tower).
+        best: tuple[float, np.ndarray] | None = None
+        dilated = cv2.dilate(heights, np.ones((3, 3), np.uint8))  # a point between two samples below does not fall through
+        for _ in range(HEAP_DROPS):
+            r, phi = pile_radius * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+            shift_xy = np.array([r * np.cos(phi), r * np.sin(phi)]) - (lo[:2] + hi[:2]) / 2
+            moved = surface + [*shift_xy, 0.0]
+            lift = float(np.max(dilated[cells(moved)] - moved[:, 2]))
+            if best is None or lift < best[0]:
+                best = (lift, shift_xy)
+        assert best is not None
+        lift, shift_xy = best
+        t = np.array([*shift_xy, lift])
+        _object_part(obj, R, t, layout.instances, layout.parts)
+        lay(surface + t)
+        top = lo + t
+        layout.keep_out.append([*(top[:2] + (hi[:2] - lo[:2]) / 2), top[2] + (hi[2] - lo[2]) / 2, float(np.linalg.norm(hi - lo)) / 2])
+    layout.placed.append((np.zeros(2), outer))
+    layout.distractor_radius = outer + rng.uniform(*cfg.placement_radius_mm)
+
+
+@dataclass
+class _Building:
+    """A layout while it is sampled: what `_spread` / `_heap` and the distractors add to."""
+
+    parts: list[Part] = field(default_factory=list)
+    instances: list[Instance] = field(default_factory=list)
+    placed: list[tuple[np.ndarray, float]] = field(default_factory=list)  # (xy, footprint radius) on the table
+    keep_out: list[list[float]] = field(default_factory=list)
+    distractor_radius: float = 0.0
+
+
 def sample_layout(catalogue: Sequence[ObjectModel], cfg: LayoutConfig, rng: np.random.Generator, reach_mm: float = 1500.0) -> Layout:
     """Sample one table-top scene from ``catalogue``.
 
     Objects get an upright pose turned about the vertical and slightly tilted (or, with
-    ``free_rotation_prob``, a uniform rotation) and are dropped onto the table by their lowest
-    vertex; footprints do not overlap (by more than the slack). ``reach_mm`` is the farthest a
-    camera goes from the centre: walls stand beyond it.
+    ``free_rotation_prob``, a uniform rotation). They are dropped onto the table by their lowest
+    vertex with footprints that do not overlap (by more than the slack), or, with ``pile_prob``,
+    heaped onto each other (`_heap`). ``reach_mm`` is the farthest a camera goes from the centre:
+    walls stand beyond it.
     """
     if not catalogue:
         raise ValueError("the catalogue is empty")
@@ -220,39 +333,19 @@ def sample_layout(catalogue: Sequence[ObjectModel], cfg: LayoutConfig, rng: np.r
     chosen = list(rng.choice(len(catalogue), size=min(n, len(catalogue)), replace=False))
     if chosen and rng.random() < cfg.second_instance_prob:
         chosen.append(chosen[int(rng.integers(len(chosen)))])
-    radius = rng.uniform(*cfg.placement_radius_mm)
-    parts: list[Part] = []
-    instances: list[Instance] = []
-    placed: list[tuple[np.ndarray, float]] = []
-    keep_out = []
-    for idx in chosen:
-        obj = catalogue[int(idx)]
-        R = _object_rotation(rng, cfg)
-        v = np.einsum("ij,vj->vi", R, obj.vertices.astype(np.float64))
-        lo, hi = v.min(0), v.max(0)
-        centre_xy = (lo[:2] + hi[:2]) / 2
-        footprint = float(np.linalg.norm(v[:, :2] - centre_xy, axis=1).max())
-        xy = _place(footprint, radius, placed, cfg.overlap_slack_mm, rng)
-        if xy is None:
-            continue
-        placed.append((xy, footprint))
-        t = np.array([xy[0] - centre_xy[0], xy[1] - centre_xy[1], -lo[2]])
-        instances.append(Instance(obj.id, obj, R, t, part=len(parts)))
-        parts.append(
-            Part(
-                (v + t).astype(np.float32),
-                obj.faces,
-                normals_w=np.einsum("ij,vj->vi", R, obj.vertex_normals).astype(np.float32),
-                obj=obj,
-                instance=len(instances) - 1,
-            )
-        )
-        keep_out.append([*xy, (hi[2] - lo[2]) / 2, float(np.linalg.norm(hi - lo)) / 2])
+    objects = [catalogue[int(idx)] for idx in chosen]
+    layout = _Building()
+    # Drawn only when heaps are asked for, so that every other configuration's scenes stay as they were.
+    if cfg.pile_prob > 0 and objects and rng.random() < cfg.pile_prob:
+        _heap(objects, cfg, rng, layout)
+    else:
+        _spread(objects, cfg, rng, layout)
+    placed, keep_out, parts = layout.placed, layout.keep_out, layout.parts
     centre = np.array([*np.mean([c for c, _ in placed], axis=0), 0.0]) if placed else np.zeros(3)
     for _ in range(int(rng.integers(cfg.distractors_per_scene[0], cfg.distractors_per_scene[1] + 1))):
         v, f = _distractor(rng, cfg)
         footprint = float(np.linalg.norm(v[:, :2], axis=1).max())
-        xy = _place(footprint, radius * cfg.distractor_radius_factor, placed, cfg.overlap_slack_mm, rng)
+        xy = _place(footprint, layout.distractor_radius, placed, cfg.overlap_slack_mm, rng)
         if xy is None:
             continue
         placed.append((xy, footprint))
@@ -261,4 +354,4 @@ def sample_layout(catalogue: Sequence[ObjectModel], cfg: LayoutConfig, rng: np.r
         top = v[:, 2].max()
         keep_out.append([*xy, top / 2, float(np.hypot(footprint, top / 2))])
     parts += _room(rng, cfg, reach_mm)
-    return Layout(parts=parts, instances=instances, keep_out=np.asarray(keep_out, np.float64).reshape(-1, 4), centre=centre)
+    return Layout(parts=parts, instances=layout.instances, keep_out=np.asarray(keep_out, np.float64).reshape(-1, 4), centre=centre)
