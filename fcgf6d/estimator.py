@@ -29,7 +29,7 @@ from fcgf6d.frames import (
 )
 from fcgf6d.geometry import backproject, fill_depth_holes, sample_indices, voxelize
 from fcgf6d.pose_request import PoseRequest, resolve_request
-from fcgf6d.proposals import chroma_histogram, is_neutral, object_proposals, proposal_detections
+from fcgf6d.proposals import is_neutral, object_colour_model, object_proposals, proposal_detections
 from fcgf6d.registration import ConfidenceModel
 from fcgf6d.search_policy import SearchPolicy
 
@@ -74,7 +74,7 @@ class PoseEstimator:
         self.ranking_threshold = float(ranking["threshold"]) if ranking else self.reported_threshold
         # Each object's colour, as the proposals compare it with a frame's (computed once).
         self.chroma = {
-            obj_id: chroma_histogram(entry.colors.cpu().numpy(), self.cfg.proposal.chroma_bins) for obj_id, entry in bundle.objects.items()
+            obj_id: object_colour_model(entry.colors.cpu().numpy(), self.cfg.proposal) for obj_id, entry in bundle.objects.items()
         }
         reported = (self.confidence_model, self.reported_threshold) if ranking else None
         self.policy = SearchPolicy(bundle, self.cfg, self.ranking_model, self._cloud_features, self.ranking_threshold, reported)

@@ -9,8 +9,9 @@ boxes localises first, cheaply and without a network, then searches crops as for
 3. what is left is split into connected clusters and covered with candidate centres (one per
    cluster and `centre_spacing_mm` grid cell);
 4. each object scores each candidate by the colour evidence of the points in a ball of half its
-   diameter: the sum over those points of the clipped log-ratio between the object's chromaticity
-   histogram and the frame's (colour and extent in one number: more points that look like the
+   diameter: the sum over those points of the clipped log-ratio between the object's colour model
+   (`object_colour_model`: its chromaticity histogram, half of it spread over warm camera white
+   balances) and the frame's (colour and extent in one number: more points that look like the
    object score higher; chromaticity ignores the light's brightness);
 5. per object, the best candidates at least half a diameter apart become `Detection`s with a
    centre (behind the seen surface by a quarter diameter, where training centred its crops) and
@@ -25,7 +26,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.ndimage import gaussian_filter
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -35,7 +36,16 @@ from fcgf6d.frames import Detection
 from fcgf6d.geometry import voxelize
 from fcgf6d.registration.appearance import chromaticity
 
-__all__ = ["ProposalConfig", "chroma_histogram", "is_neutral", "object_proposals", "proposal_box", "remove_planes", "sphere_box"]
+__all__ = [
+    "ProposalConfig",
+    "chroma_histogram",
+    "is_neutral",
+    "object_colour_model",
+    "object_proposals",
+    "proposal_box",
+    "remove_planes",
+    "sphere_box",
+]
 
 
 class ProposalConfig(BaseModel):
@@ -55,7 +65,22 @@ class ProposalConfig(BaseModel):
     chroma_bins: int = Field(32, ge=4, le=64)
     llr_clip: float = Field(3.0, gt=0, description="|log-ratio| of one point's colour is clipped to this")
     box_radius: float = Field(0.4, gt=0, le=2, description="a proposal's pixel box: its sphere of this many diameters")
+    # A camera's white balance moves every chromaticity of a frame; real sensors run warm (red/green
+    # 1.23-1.38 on the real YCB-V frames, docs/data.md). An object's colour model keeps
+    # 1 - cast_share of its own colours and spreads cast_share over red x blue gains of
+    # exp(cast_red_log) x exp(cast_blue_log), `cast_steps` each (docs/benchmarks.md, "White balance").
+    cast_share: float = Field(0.5, ge=0, le=1, description="share of an object's colour model spread over camera white balances")
+    cast_red_log: tuple[float, float] = Field((0.0, 0.35), description="log red gains (low, high) of the spread")
+    cast_blue_log: tuple[float, float] = Field((-0.1, 0.1), description="log blue gains (low, high) of the spread")
+    cast_steps: int = Field(5, ge=1, le=9, description="gains per channel in the spread")
     seed: int = 0
+
+    @field_validator("cast_red_log", "cast_blue_log")
+    @classmethod
+    def _ordered(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if not value[0] <= value[1] or max(abs(value[0]), abs(value[1])) > 1.0:
+            raise ValueError(f"must be (low, high) with low <= high within [-1, 1], got {value}")
+        return value
 
 
 @dataclass(frozen=True)
@@ -77,6 +102,24 @@ def chroma_histogram(colors: np.ndarray, bins: int, smooth: float = 1.0) -> np.n
     hist, _, _ = np.histogram2d(rg[:, 0], rg[:, 1], bins=bins, range=[[0, 1], [0, 1]])
     hist = gaussian_filter(hist, smooth) + 1e-3 * max(hist.sum(), 1.0) / bins**2
     return hist / hist.sum()
+
+
+def object_colour_model(colors: np.ndarray, cfg: ProposalConfig) -> np.ndarray:
+    """(bins, bins) float64 the chromaticity density the proposals compare a frame's with, for an
+    object of colors (N, 3) in [0, 1]: 1 - `cfg.cast_share` of its own colours' histogram and
+    `cfg.cast_share` of the mean histogram of those colours under the camera white balances of
+    `cfg.cast_red_log` x `cfg.cast_blue_log` (each channel's gain, clipped at 1 as a camera's)."""
+    own = chroma_histogram(colors, cfg.chroma_bins)
+    if cfg.cast_share == 0.0:
+        return own
+    colors = np.asarray(colors, np.float64)
+    casts = [
+        chroma_histogram(np.clip(colors * np.exp([red, 0.0, blue]), 0.0, 1.0), cfg.chroma_bins)
+        for red in np.linspace(*cfg.cast_red_log, cfg.cast_steps)
+        for blue in np.linspace(*cfg.cast_blue_log, cfg.cast_steps)
+    ]
+    model = (1.0 - cfg.cast_share) * own + cfg.cast_share * np.mean(casts, axis=0)
+    return model / model.sum()
 
 
 def is_neutral(colors: np.ndarray, spread: float = 0.05) -> bool:
@@ -179,7 +222,7 @@ def object_proposals(
     Args:
         points_mm: (N, 3) float32 the frame's back-projected points, mm; colors: (N, 3) in [0, 1].
         K: (3, 3) intrinsics; image_size: (height, width) pixels.
-        objects: (id, diameter mm, chroma histogram (B, B) from `chroma_histogram`) per object.
+        objects: (id, diameter mm, colour model (B, B) from `object_colour_model`) per object.
         per_object: candidates kept per object (>= 1), or {object id: count}.
     Returns:
         {object id: proposals, best first}; an object gets fewer (none) when the frame has fewer

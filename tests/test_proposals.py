@@ -5,10 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import rendered_frame
 from fcgf6d.frames import Detection
 from fcgf6d.geometry import backproject
 from fcgf6d.objects import sample_surface
-from fcgf6d.proposals import ProposalConfig, chroma_histogram, object_proposals, proposal_detections, remove_planes, sphere_box
+from fcgf6d.proposals import (
+    ProposalConfig,
+    chroma_histogram,
+    object_colour_model,
+    object_proposals,
+    proposal_detections,
+    remove_planes,
+    sphere_box,
+)
 
 pytestmark = pytest.mark.unit
 
@@ -94,6 +103,8 @@ def test_bad_arguments_name_the_bad_value() -> None:
         chroma_histogram(np.zeros((3, 4)), 8)
     with pytest.raises(ValueError):
         ProposalConfig(voxel_mm=0)
+    with pytest.raises(ValueError, match="low <= high"):
+        ProposalConfig(cast_red_log=(0.3, 0.1))
 
 
 def test_sphere_box_is_the_projected_sphere_clipped_to_the_image() -> None:
@@ -110,3 +121,58 @@ def test_chroma_histogram_is_a_density_that_ignores_brightness() -> None:
     bright, dark = chroma_histogram(colours, 16), chroma_histogram(0.3 * colours, 16)
     assert bright.sum() == pytest.approx(1.0) and (bright > 0).all()
     np.testing.assert_allclose(bright, dark, atol=1e-6)
+
+
+def test_object_colour_model_keeps_the_objects_colours_and_covers_a_warm_camera(lmo_catalogue) -> None:
+    duck = next(o for o in lmo_catalogue if o.name == "duck")
+    colours = sample_surface(duck, 2048, np.random.default_rng(3))[1].astype(np.float64)
+    plain_cfg, cast_cfg = ProposalConfig(cast_share=0.0), ProposalConfig()
+    plain, cast = object_colour_model(colours, plain_cfg), object_colour_model(colours, cast_cfg)
+    np.testing.assert_array_equal(plain, chroma_histogram(colours, plain_cfg.chroma_bins))
+    assert cast.sum() == pytest.approx(1.0) and (cast > 0).all()
+
+    def mean_log_density(model: np.ndarray, rgb: np.ndarray) -> float:
+        bins = (np.clip(rgb / rgb.sum(1, keepdims=True), 0, 1 - 1e-9)[:, :2] * model.shape[0]).astype(int)
+        return float(np.log(model[bins[:, 0], bins[:, 1]]).mean())
+
+    warm = np.clip(colours * [1.3, 1.0, 1.0], 0, 1)
+    # Seen through a warm camera the duck is far likelier under the spread model...
+    assert mean_log_density(cast, warm) > mean_log_density(plain, warm) + 0.25
+    # ...while its own colours lose at most what the spread's share takes from them (log 2).
+    assert mean_log_density(cast, colours) > mean_log_density(plain, colours) - np.log(2.0)
+
+
+@pytest.mark.slow
+def test_warm_white_balance_keeps_the_proposals_on_the_objects(lmo_catalogue) -> None:
+    """Full-size renders (seed 7) through a camera with red gain 1.3, as real sensors run warm: the
+    colour model spread over warm casts finds more instances than the object's colours alone, and
+    loses nothing under a neutral camera."""
+    from training.synth.config import SynthConfig, ViewConfig
+    from training.synth.writer import render_scene
+
+    by_id = {o.id: o for o in lmo_catalogue}
+
+    def hits(red_gain: float, cfg: ProposalConfig) -> tuple[int, int]:
+        synth = SynthConfig(view=ViewConfig(shadows=False, red_gain=(red_gain, red_gain)), frames_per_scene=1)
+        rng = np.random.default_rng(0)
+        specs = [(o.id, float(o.diameter_mm), object_colour_model(sample_surface(o, 2048, rng)[1], cfg)) for o in lmo_catalogue]
+        found = total = 0
+        for scene_id in range(8):
+            frame = rendered_frame(*render_scene(lmo_catalogue, synth, 7, scene_id, nthreads=1))
+            cloud = backproject(frame.depth.astype(np.float32), frame.K, 1.0, frame.rgb)
+            proposals = object_proposals(cloud.points_mm, cloud.colors, frame.K, frame.depth.shape, specs, 3, cfg)
+            for inst in frame.instances:
+                if inst["visib_fract"] < 0.5:
+                    continue
+                obj = by_id[inst["obj_id"]]
+                centre = inst["R"] @ (0.5 * (obj.vertices.min(0) + obj.vertices.max(0))) + inst["t"]
+                total += 1
+                found += any(np.linalg.norm(p.centre_mm - centre) < 0.35 * obj.diameter_mm for p in proposals[obj.id])
+        return found, total
+
+    plain_cfg, cast_cfg = ProposalConfig(cast_share=0.0), ProposalConfig()
+    (warm_plain, total), (warm_cast, _) = hits(1.3, plain_cfg), hits(1.3, cast_cfg)
+    (neutral_plain, _), (neutral_cast, _) = hits(1.0, plain_cfg), hits(1.0, cast_cfg)
+    assert total >= 30
+    assert warm_cast >= warm_plain + 3 and warm_cast >= 0.75 * total, (warm_plain, warm_cast, total)
+    assert neutral_cast >= neutral_plain - 1, (neutral_plain, neutral_cast, total)
