@@ -247,11 +247,32 @@ def _surface_points(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.concatenate([vertices, vertices[faces].mean(1)])
 
 
+def _bin_walls(inner: float, wall: float, colour: np.ndarray) -> tuple[list[Part], np.ndarray]:
+    """An open box's four 8 mm walls around |x|, |y| <= inner on the table, `wall` mm high, and
+    (P, 3) points of their tops every half cell (for the heap's height map)."""
+    thick = 8.0
+    outer = inner + thick
+    o3d = open3d()
+    parts, rims = [], []
+    for sx, sy, x0, y0 in (
+        (2 * outer, thick, -outer, -outer),
+        (2 * outer, thick, -outer, inner),
+        (thick, 2 * inner, -outer, -inner),
+        (thick, 2 * inner, inner, -inner),
+    ):
+        v, f = _mesh_arrays(o3d.geometry.TriangleMesh.create_box(sx, sy, wall))
+        parts.append(Part((v + [x0, y0, 0.0]).astype(np.float32), f, solid=colour))
+        gx, gy = np.meshgrid(np.arange(x0, x0 + sx + 1e-6, HEAP_CELL_MM / 2), np.arange(y0, y0 + sy + 1e-6, HEAP_CELL_MM / 2))
+        rims.append(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, wall)]))
+    return parts, np.concatenate(rims)
+
+
 def _heap(objects: list[ObjectModel], cfg: LayoutConfig, rng: np.random.Generator, layout: _Building) -> None:
-    """The objects drop one after another within `pile_radius_mm` of the origin, each coming to rest
-    where its lowest point first touches what lies below (the table, earlier objects, a bin's
-    rim) on a height map of `HEAP_CELL_MM` cells, at the lowest of `HEAP_DROPS` drop points. No physics: a heap as a bin holds it, objects
-    leaning on each other, not a stable stack. With `bin_prob` the heap lies in an open box."""
+    """The objects drop one after another within `pile_radius_mm` of the origin, each coming to
+    rest where its lowest point first touches what lies below (the table, earlier objects, a bin's
+    rim) on a height map of `HEAP_CELL_MM` cells, at the lowest of `HEAP_DROPS` drop points. No
+    physics: objects lean on each other as in a bin, not a stable stack. With `bin_prob` the heap
+    lies in an open box."""
     pile_radius = rng.uniform(*cfg.pile_radius_mm)
     reach = pile_radius + max(float(np.linalg.norm(o.vertices, axis=1).max()) for o in objects) + 80.0
     size = int(np.ceil(2 * reach / HEAP_CELL_MM))
@@ -266,43 +287,31 @@ def _heap(objects: list[ObjectModel], cfg: LayoutConfig, rng: np.random.Generato
 
     outer = pile_radius + 60.0
     if rng.random() < cfg.bin_prob:
-        inner, wall, thick = pile_radius + rng.uniform(20.0, 60.0), rng.uniform(*cfg.bin_height_mm), 8.0
-        outer = inner + thick
-        colour = _random_colour(rng)
-        o3d = open3d()
-        for sx, sy, x0, y0 in (
-            (2 * outer, thick, -outer, -outer),
-            (2 * outer, thick, -outer, inner),
-            (thick, 2 * inner, -outer, -inner),
-            (thick, 2 * inner, inner, -inner),
-        ):
-            v, f = _mesh_arrays(o3d.geometry.TriangleMesh.create_box(sx, sy, wall))
-            v = v + [x0, y0, 0.0]
-            layout.parts.append(Part(v.astype(np.float32), f, solid=colour))
-            gx, gy = np.meshgrid(np.arange(x0, x0 + sx + 1e-6, HEAP_CELL_MM / 2), np.arange(y0, y0 + sy + 1e-6, HEAP_CELL_MM / 2))
-            lay(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, wall)]))
+        inner, wall = pile_radius + rng.uniform(20.0, 60.0), rng.uniform(*cfg.bin_height_mm)
+        walls, rims = _bin_walls(inner, wall, _random_colour(rng))
+        layout.parts += walls
+        lay(rims)
+        outer = inner + 8.0
         layout.keep_out.append([0.0, 0.0, wall / 2, float(np.hypot(outer, wall / 2))])
     for obj in objects:
         R = _object_rotation(rng, cfg)
         surface = _surface_points(np.einsum("ij,vj->vi", R, obj.vertices.astype(np.float64)), obj.faces)
         lo, hi = surface.min(0), surface.max(0)
-        # Of a few drop points it settles at the lowest (it slides into a gap rather than topping a tower).
-        best: tuple[float, np.ndarray] | None = None
-        dilated = cv2.dilate(heights, np.ones((3, 3), np.uint8))  # a point between two samples below does not fall through
+        # A 3 x 3 cell maximum: a point between two surface samples below does not fall through.
+        below = cv2.dilate(heights, np.ones((3, 3), np.uint8))
+        drops = []  # (rest height, xy shift) per drop point; the lowest wins: it slides into a gap, not onto a tower
         for _ in range(HEAP_DROPS):
             r, phi = pile_radius * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
             shift_xy = np.array([r * np.cos(phi), r * np.sin(phi)]) - (lo[:2] + hi[:2]) / 2
             moved = surface + [*shift_xy, 0.0]
-            lift = float(np.max(dilated[cells(moved)] - moved[:, 2]))
-            if best is None or lift < best[0]:
-                best = (lift, shift_xy)
-        assert best is not None
-        lift, shift_xy = best
+            drops.append((float(np.max(below[cells(moved)] - moved[:, 2])), shift_xy))
+        lift, shift_xy = min(drops, key=lambda drop: drop[0])
         t = np.array([*shift_xy, lift])
         _object_part(obj, R, t, layout.instances, layout.parts)
         lay(surface + t)
-        top = lo + t
-        layout.keep_out.append([*(top[:2] + (hi[:2] - lo[:2]) / 2), top[2] + (hi[2] - lo[2]) / 2, float(np.linalg.norm(hi - lo)) / 2])
+        low_corner = lo + t
+        middle = low_corner + (hi - lo) / 2
+        layout.keep_out.append([*middle, float(np.linalg.norm(hi - lo)) / 2])
     layout.placed.append((np.zeros(2), outer))
     layout.distractor_radius = outer + rng.uniform(*cfg.placement_radius_mm)
 
