@@ -66,9 +66,10 @@ class ProposalConfig(BaseModel):
     llr_clip: float = Field(3.0, gt=0, description="|log-ratio| of one point's colour is clipped to this")
     box_radius: float = Field(0.4, gt=0, le=2, description="a proposal's pixel box: its sphere of this many diameters")
     # A camera's white balance moves every chromaticity of a frame; real sensors run warm (red/green
-    # 1.23-1.38 on the real YCB-V frames, docs/data.md). An object's colour model keeps
+    # 1.23-1.38 over the real YCB-V frames, docs/data.md). An object's colour model keeps
     # 1 - cast_share of its own colours and spreads cast_share over red x blue gains of
-    # exp(cast_red_log) x exp(cast_blue_log), `cast_steps` each (docs/benchmarks.md, "White balance").
+    # exp(cast_red_log) x exp(cast_blue_log), `cast_steps` each (docs/benchmarks.md, "White balance in
+    # the proposals").
     cast_share: float = Field(0.5, ge=0, le=1, description="share of an object's colour model spread over camera white balances")
     cast_red_log: tuple[float, float] = Field((0.0, 0.35), description="log red gains (low, high) of the spread")
     cast_blue_log: tuple[float, float] = Field((-0.1, 0.1), description="log blue gains (low, high) of the spread")
