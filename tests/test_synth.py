@@ -78,9 +78,9 @@ def test_layout_objects_rest_on_the_table(catalogue) -> None:
 
 
 def test_heaped_objects_rest_on_each_other_and_no_deeper_than_a_cell(catalogue) -> None:
-    """`pile_prob` 1: every object lies on the table or on another, its lowest point touching, and
-    none sinks into another by more than the height map's cells; with `bin_prob` 1 a box holds
-    them. The other configurations draw no heap randomness (their scenes stay as they were)."""
+    """`pile_prob` 1: every object lies on the table or against an earlier object or a bin's rim,
+    and none sinks into another by more than a few of the height map's cells; with `bin_prob` 1 a
+    box holds them. With `pile_prob` 0 every object rests on the table as before."""
     from training.synth.layout import HEAP_CELL_MM
 
     cfg = LayoutConfig(objects_per_scene=(5, 5), free_rotation_prob=1.0, pile_prob=1.0, bin_prob=1.0)
