@@ -29,6 +29,20 @@ def _object_specs(catalogue) -> list[tuple[int, float, np.ndarray]]:
     ]
 
 
+def _proposed(frame, proposals, by_id) -> tuple[int, int]:
+    """(instances at least half visible with a proposal of their object within 0.35 of its
+    diameter of their centre, instances at least half visible) in one rendered frame."""
+    found = total = 0
+    for inst in frame.instances:
+        if inst["visib_fract"] < 0.5:
+            continue
+        obj = by_id[inst["obj_id"]]
+        centre = inst["R"] @ (0.5 * (obj.vertices.min(0) + obj.vertices.max(0))) + inst["t"]
+        total += 1
+        found += any(np.linalg.norm(p.centre_mm - centre) < 0.35 * obj.diameter_mm for p in proposals[obj.id])
+    return found, total
+
+
 def test_proposals_put_a_candidate_near_most_visible_objects(rendered_frames, lmo_catalogue) -> None:
     specs = _object_specs(lmo_catalogue)
     by_id = {o.id: o for o in lmo_catalogue}
@@ -37,13 +51,8 @@ def test_proposals_put_a_candidate_near_most_visible_objects(rendered_frames, lm
         cloud = backproject(frame.depth.astype(np.float32), frame.K, 1.0, frame.rgb)
         proposals = object_proposals(cloud.points_mm, cloud.colors, frame.K, frame.depth.shape, specs, 3, ProposalConfig())
         assert set(proposals) == {s[0] for s in specs}
-        for inst in frame.instances:
-            if inst["visib_fract"] < 0.5:
-                continue
-            obj = by_id[inst["obj_id"]]
-            centre = inst["R"] @ (0.5 * (obj.vertices.min(0) + obj.vertices.max(0))) + inst["t"]
-            total += 1
-            hits += any(np.linalg.norm(p.centre_mm - centre) < 0.35 * obj.diameter_mm for p in proposals[obj.id])
+        found, seen = _proposed(frame, proposals, by_id)
+        hits, total = hits + found, total + seen
     assert total >= 5 and hits >= 0.7 * total, (hits, total)
 
 
@@ -152,27 +161,27 @@ def test_warm_white_balance_keeps_the_proposals_on_the_objects(lmo_catalogue) ->
 
     by_id = {o.id: o for o in lmo_catalogue}
 
-    def hits(red_gain: float, cfg: ProposalConfig) -> tuple[int, int]:
-        synth = SynthConfig(view=ViewConfig(shadows=False, red_gain=(red_gain, red_gain)), frames_per_scene=1)
-        rng = np.random.default_rng(0)
-        specs = [(o.id, float(o.diameter_mm), object_colour_model(sample_surface(o, 2048, rng)[1], cfg)) for o in lmo_catalogue]
-        found = total = 0
-        for scene_id in range(8):
-            frame = rendered_frame(*render_scene(lmo_catalogue, synth, 7, scene_id, nthreads=1))
-            cloud = backproject(frame.depth.astype(np.float32), frame.K, 1.0, frame.rgb)
-            proposals = object_proposals(cloud.points_mm, cloud.colors, frame.K, frame.depth.shape, specs, 3, cfg)
-            for inst in frame.instances:
-                if inst["visib_fract"] < 0.5:
-                    continue
-                obj = by_id[inst["obj_id"]]
-                centre = inst["R"] @ (0.5 * (obj.vertices.min(0) + obj.vertices.max(0))) + inst["t"]
-                total += 1
-                found += any(np.linalg.norm(p.centre_mm - centre) < 0.35 * obj.diameter_mm for p in proposals[obj.id])
-        return found, total
-
     plain_cfg, cast_cfg = ProposalConfig(cast_share=0.0), ProposalConfig()
-    (warm_plain, total), (warm_cast, _) = hits(1.3, plain_cfg), hits(1.3, cast_cfg)
-    (neutral_plain, _), (neutral_cast, _) = hits(1.0, plain_cfg), hits(1.0, cast_cfg)
+
+    def hits(red_gain: float) -> tuple[tuple[int, int], tuple[int, int]]:
+        """(found, total) with the object's colours alone and with the spread model, on the same frames."""
+        synth = SynthConfig(view=ViewConfig(shadows=False, red_gain=(red_gain, red_gain)), frames_per_scene=1)
+        frames = [rendered_frame(*render_scene(lmo_catalogue, synth, 7, scene_id, nthreads=1)) for scene_id in range(8)]
+        counts = []
+        for cfg in (plain_cfg, cast_cfg):
+            rng = np.random.default_rng(0)
+            specs = [(o.id, float(o.diameter_mm), object_colour_model(sample_surface(o, 2048, rng)[1], cfg)) for o in lmo_catalogue]
+            found = total = 0
+            for frame in frames:
+                cloud = backproject(frame.depth.astype(np.float32), frame.K, 1.0, frame.rgb)
+                proposals = object_proposals(cloud.points_mm, cloud.colors, frame.K, frame.depth.shape, specs, 3, cfg)
+                in_frame = _proposed(frame, proposals, by_id)
+                found, total = found + in_frame[0], total + in_frame[1]
+            counts.append((found, total))
+        return counts[0], counts[1]
+
+    (warm_plain, total), (warm_cast, _) = hits(1.3)
+    (neutral_plain, _), (neutral_cast, _) = hits(1.0)
     assert total >= 30
     assert warm_cast >= warm_plain + 3 and warm_cast >= 0.75 * total, (warm_plain, warm_cast, total)
     assert neutral_cast >= neutral_plain - 1, (neutral_plain, neutral_cast, total)
