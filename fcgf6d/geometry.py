@@ -17,6 +17,8 @@ __all__ = [
     "backproject",
     "fill_depth_holes",
     "intrinsics_matrix",
+    "random_rotation",
+    "rotation_about",
     "sample_indices",
     "transform_points",
     "voxelize",
@@ -271,3 +273,26 @@ def transform_points(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.nda
     if R.shape != (3, 3) or t.shape != (3,):
         raise ValueError(f"R must be (3, 3) and t (3,), got {R.shape} and {t.shape}")
     return (points @ R.T + t).astype(points.dtype, copy=False)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniform random rotation (3, 3) float64 (normalised Gaussian quaternion)."""
+    q = rng.standard_normal(4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_about(axis: np.ndarray | list[float], angle_rad: float) -> np.ndarray:
+    """Rotation (3, 3) float64 by `angle_rad` about `axis` (3,), any non-zero length."""
+    a = np.asarray(axis, np.float64).reshape(3)
+    norm = float(np.linalg.norm(a))
+    if not norm > 0:
+        raise ValueError(f"rotation axis must be non-zero, got {a}")
+    R, _ = cv2.Rodrigues(a * (float(angle_rad) / norm))
+    return R

@@ -203,3 +203,83 @@ def test_crop_jitter_moves_the_crop_centre_within_its_ball(tiny_samples: Path) -
     assert np.linalg.norm(pair.scene_points_mm - centre, axis=1).max() <= 0.75 * pair.diameter_mm + 1e-3
     with pytest.raises(ValueError, match="crop_jitter"):
         tiny_config(tiny_samples, augment__crop_jitter=-0.1)
+
+
+def test_view_roll_turns_the_crop_about_its_line_of_sight_and_the_pose_with_it(tiny_samples: Path) -> None:
+    """`augment.view_roll_deg` rolls the cropped scene about the line through the camera and the
+    crop centre: every point keeps its distance from the camera (so the crop shows what a rolled
+    camera would see), the returned pose still puts the object on its positives, and the crop
+    is a turned copy of the unrolled one, not the same points."""
+    import numpy as np
+
+    from fcgf6d.geometry import transform_points
+    from training.data import DrawKey, PairDataset
+
+    # Erasing off, so both draws keep the same points before the roll.
+    base = dict(augment__random_erasing=False, augment__color_jitter=False)
+    rolled_ds = PairDataset(tiny_samples, tiny_config(tiny_samples, augment__view_roll_deg=180.0, **base), seed=5)
+    plain_ds = PairDataset(tiny_samples, tiny_config(tiny_samples, **base), seed=5)
+    turned = []
+    for step in range(4):
+        key = DrawKey(step, epoch=0, step=step)
+        rolled, plain = rolled_ds[key], plain_ds[key]
+        obj_cam = transform_points(rolled.obj_points_mm.astype(np.float64), rolled.R, rolled.t)
+        dist = np.linalg.norm(obj_cam[rolled.positives[:, 0]] - rolled.scene_points_mm[rolled.positives[:, 1]], axis=1)
+        assert len(rolled.positives) > 20 and np.all(dist < rolled_ds.cfg.mining.tau_p_mm)
+        ranges = np.sort(np.linalg.norm(rolled.scene_points_mm, axis=1))
+        plain_ranges = np.sort(np.linalg.norm(plain.scene_points_mm, axis=1))
+        # Voxelising after the roll keeps other representatives: compare the spread of ranges.
+        assert abs(ranges.mean() - plain_ranges.mean()) < 2.0 and abs(ranges.max() - plain_ranges.max()) < 5.0
+        assert np.allclose(np.linalg.norm(rolled.t), np.linalg.norm(plain.t), atol=1e-3)
+        turned.append(np.degrees(np.arccos(np.clip((np.trace(rolled.R.T @ plain.R) - 1) / 2, -1, 1))))
+    assert max(turned) > 20.0, turned
+    with pytest.raises(ValueError, match="view_roll_deg"):
+        tiny_config(tiny_samples, augment__view_roll_deg=200.0)
+
+
+def test_object_rotation_turns_the_input_and_the_pose_compensates(tiny_samples: Path) -> None:
+    """`augment.object_rotation_prob` 1 gives the object tower its points in a random turn; the
+    returned pose turns back, so the posed object lies where it did and its positives hold."""
+    import numpy as np
+
+    from fcgf6d.geometry import transform_points
+    from training.data import DrawKey, PairDataset
+
+    cfg = tiny_config(tiny_samples, augment__object_rotation_prob=1.0, augment__random_erasing=False)
+    ds = PairDataset(tiny_samples, cfg, seed=5)
+    plain = PairDataset(tiny_samples, tiny_config(tiny_samples, augment__random_erasing=False), seed=5, augment=False)
+    key = DrawKey(1, epoch=0, step=0)
+    pair, ref = ds[key], plain[key]
+    assert not np.allclose(pair.R, ref.R, atol=1e-2)
+    assert np.allclose(pair.t, ref.t)
+    obj_cam = transform_points(pair.obj_points_mm.astype(np.float64), pair.R, pair.t)
+    dist = np.linalg.norm(obj_cam[pair.positives[:, 0]] - pair.scene_points_mm[pair.positives[:, 1]], axis=1)
+    assert len(pair.positives) > 20 and np.all(dist < cfg.mining.tau_p_mm)
+    # The posed object's centre of mass is where the unturned object's is (same surface pool).
+    assert np.linalg.norm(obj_cam.mean(0) - transform_points(ref.obj_points_mm.astype(np.float64), ref.R, ref.t).mean(0)) < 3.0
+
+
+def test_several_samples_folders_train_as_one(tiny_samples: Path, tmp_path: Path) -> None:
+    """`data.train_dir` may list folders: their pairs follow each other, and a folder made from
+    other objects is refused by name."""
+    import shutil
+
+    import numpy as np
+
+    from training.data import DrawKey, PairDataset
+
+    one = PairDataset(tiny_samples, tiny_config(tiny_samples), seed=5)
+    cfg = tiny_config(tiny_samples, data__train_dir=[str(tiny_samples), str(tiny_samples)])
+    both = PairDataset(cfg.data.train_dir, cfg, seed=5)
+    assert len(both) == 2 * len(one)
+    assert both.items[len(one)][1] == one.items[0][1] and both.files[both.items[len(one)][0]] == one.files[one.items[0][0]]
+    frame = both._frame(both.items[len(one)][0])
+    assert np.array_equal(frame.points_mm, one._frame(one.items[0][0]).points_mm)
+    assert len(both[DrawKey(len(one), 0, 0)].positives) > 0
+    other = tmp_path / "other"
+    shutil.copytree(tiny_samples, other)
+    table = json.loads((other / "objects.json").read_text())
+    table[0]["diameter_mm"] += 10.0
+    (other / "objects.json").write_text(json.dumps(table))
+    with pytest.raises(ValueError, match="differ from"):
+        PairDataset([tiny_samples, other], cfg, seed=5)

@@ -36,7 +36,7 @@ class _Section(BaseModel):
 class DataConfig(_Section):
     """Where the pre-processed samples are and how each training pair is drawn from them."""
 
-    train_dir: Path = Field(description="folder written by `python -m training.samples`")
+    train_dir: Path | list[Path] = Field(description="folder written by `python -m training.samples`, or a list of them")
     val_dir: Path | None = Field(None, description="held-out samples for the correct-match share")
     voxel_mm: float = Field(2.0, gt=0, description="Q")
     scene_points: int = Field(50_000, ge=1, description="V_S, voxels kept after voxelising (as the service samples them)")
@@ -129,6 +129,14 @@ class AugmentConfig(_Section):
     # 0.3 d of the object's centre (docs/registration.md, "Re-centred detection crops").
     crop_jitter: float = Field(
         0.0, ge=0, description="crop centre moved uniformly within a ball of this many object diameters (0: the true centre)"
+    )
+    # A roll about the line of sight keeps the camera at the origin, so the crop shows exactly the
+    # surfaces a rolled camera would see: real in-plane orientations, never an impossible view.
+    view_roll_deg: float = Field(
+        0.0, ge=0, le=180, description="scene rotated about the line of sight through the crop centre by U(-a, a) degrees"
+    )
+    object_rotation_prob: float = Field(
+        0.0, ge=0, le=1, description="chance of a uniform random rotation of the object's input points (the pose compensates)"
     )
 
 

@@ -14,7 +14,7 @@ sampled; the object samples V_O pool points and then voxelises.
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 from torch.utils.data import Dataset, DistributedSampler, Sampler
 
-from fcgf6d.geometry import sample_indices, transform_points, voxelize
+from fcgf6d.geometry import random_rotation, rotation_about, sample_indices, transform_points, voxelize
 from training.augment import color_jitter, erase_around, erasing_centre
 from training.config import TrainConfig
 from training.mining import cloud_diameter, mine_positives, safety_radii
@@ -93,15 +93,22 @@ def make_pair(
     Args:
         crop_factor: keep only scene points within crop_factor x diameter of the object's centre
             (None: the whole scene), moved by up to `augment.crop_jitter` diameters when augmenting.
-        augment: apply colour jitter, random erasing and crop jitter (as configured); off for
-            validation.
+        augment: apply colour jitter, random erasing, crop jitter, the view roll and the object's
+            rotation (as configured); off for validation. A roll or rotation changes the returned
+            pose (R, t) to match the turned points.
     """
     d, a, m = cfg.data, cfg.augment, cfg.mining
     R, t = frame.R[instance].astype(np.float64), frame.t[instance].astype(np.float64)
+    centre = pool.centre_mm.astype(np.float64) @ R.T + t
 
     # Object: V_O points of the surface pool, then one random point per voxel.
     chosen = sample_indices(pool.points_mm.shape[0], d.object_points, rng)
     obj_pts, obj_cols = pool.points_mm[chosen], pool.colors[chosen]
+    if augment and a.object_rotation_prob > 0 and rng.random() < a.object_rotation_prob:
+        # The input turns by Q and the pose by Q^T: the object sits where it did in the scene.
+        turn = random_rotation(rng)
+        obj_pts = (obj_pts.astype(np.float64) @ turn.T).astype(np.float32)
+        R = R @ turn.T
     if augment and a.color_jitter:
         obj_cols = color_jitter(obj_cols, rng, a.brightness, a.contrast, a.saturation, a.hue)
     vox = voxelize(obj_pts, d.voxel_mm, mode="random", rng=rng)
@@ -110,11 +117,14 @@ def make_pair(
     # Scene: optional crop around the object's centre, voxelise, V_S voxels.
     pts, cols, labels = frame.points_mm, frame.colors, frame.labels
     if crop_factor is not None:
-        centre = pool.centre_mm.astype(np.float64) @ R.T + t
         if augment and a.crop_jitter > 0:
             centre = centre + _in_ball(rng, a.crop_jitter * pool.diameter_mm)
         keep = ((pts - centre.astype(np.float32)) ** 2).sum(1) <= np.float32(crop_factor * pool.diameter_mm) ** 2
         pts, cols, labels = pts[keep], cols[keep], labels[keep]
+        if augment and a.view_roll_deg > 0:
+            roll = rotation_about(centre, np.deg2rad(rng.uniform(-a.view_roll_deg, a.view_roll_deg)))
+            pts = (pts.astype(np.float64) @ roll.T).astype(np.float32)
+            R, t = roll @ R, roll @ t
     svox = voxelize(pts, d.voxel_mm, mode="random", rng=rng)
     vsel = sample_indices(svox.representative.shape[0], d.scene_points, rng)
     sel = svox.representative[vsel]
@@ -151,10 +161,13 @@ def make_pair(
 
 
 class PairDataset(Dataset):
-    """(scene, object instance) pairs of a samples folder; `dataset[DrawKey(...)]` -> PairSample.
+    """(scene, object instance) pairs of one or more samples folders; `dataset[DrawKey(...)]` ->
+    PairSample.
 
     Args:
-        samples_dir: a folder written by `training.samples`.
+        samples_dir: a folder written by `training.samples`, or a list of them (their pairs in
+            order; the objects' surface pools are the first folder's, and every folder must hold
+            the same objects).
         cfg: the training config (data, mining and augmentation sections are used).
         seed: base seed of every draw.
         augment: colour jitter / random erasing as configured (False for validation).
@@ -165,33 +178,43 @@ class PairDataset(Dataset):
 
     def __init__(
         self,
-        samples_dir: str | Path,
+        samples_dir: str | Path | Sequence[str | Path],
         cfg: TrainConfig,
         seed: int,
         augment: bool = True,
         crop: bool | None = None,
         cache_frames: int = 8,
     ) -> None:
-        self.dir = Path(samples_dir)
+        dirs = [Path(samples_dir)] if isinstance(samples_dir, (str, Path)) else [Path(p) for p in samples_dir]
+        if not dirs:
+            raise ValueError("PairDataset needs at least one samples folder")
+        self.dir = dirs[0]
         self.cfg = cfg
         self.seed = int(seed)
         self.augment = augment
         self.crop = cfg.data.crop if crop is None else crop
-        meta = read_meta(self.dir)
         self.pools = load_objects(self.dir)
         wanted = set(cfg.data.object_ids) if cfg.data.object_ids is not None else set(self.pools)
-        self.files: list[str] = [f["file"] for f in meta["frames"]]
-        self.items: list[tuple[int, int]] = [
-            (fi, k)
-            for fi, f in enumerate(meta["frames"])
-            for k, inst in enumerate(f["instances"])
-            if inst["obj_id"] in wanted
-            and inst["obj_id"] in self.pools
-            and inst["visib_fract"] >= cfg.data.min_visib_fract
-            and inst["points"] >= cfg.data.min_visible_points
-        ]
+        self.files: list[Path] = []
+        self.items: list[tuple[int, int]] = []
+        for folder in dirs:
+            if folder != self.dir:
+                _check_same_objects(self.dir, self.pools, folder, load_objects(folder))
+            meta = read_meta(folder)
+            first = len(self.files)
+            self.files += [folder / f["file"] for f in meta["frames"]]
+            self.items += [
+                (first + fi, k)
+                for fi, f in enumerate(meta["frames"])
+                for k, inst in enumerate(f["instances"])
+                if inst["obj_id"] in wanted
+                and inst["obj_id"] in self.pools
+                and inst["visib_fract"] >= cfg.data.min_visib_fract
+                and inst["points"] >= cfg.data.min_visible_points
+            ]
         if not self.items:
-            raise ValueError(f"{self.dir}: no instance passes the filters (visib_fract, points, object_ids)")
+            names = ", ".join(str(p) for p in dirs)
+            raise ValueError(f"{names}: no instance passes the filters (visib_fract, points, object_ids)")
         self._cache: OrderedDict[int, FrameSample] = OrderedDict()
         self._cache_size = cache_frames
 
@@ -202,7 +225,7 @@ class PairDataset(Dataset):
         if fi in self._cache:
             self._cache.move_to_end(fi)
             return self._cache[fi]
-        frame = load_frame(self.dir / self.files[fi])
+        frame = load_frame(self.files[fi])
         self._cache[fi] = frame
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
@@ -219,6 +242,14 @@ class PairDataset(Dataset):
         pool = self.pools[int(frame.obj_ids[inst])]
         crop = self.cfg.data.crop_factor_at(key.step) if self.crop else None
         return make_pair(frame, inst, pool, self.cfg, rng, crop, augment=self.augment)
+
+
+def _check_same_objects(first: Path, pools: dict[int, ObjectPool], folder: Path, others: dict[int, ObjectPool]) -> None:
+    """Folders trained together must be made from the same models (the first one's pools are used)."""
+    mine = {i: round(p.diameter_mm, 3) for i, p in pools.items()}
+    theirs = {i: round(p.diameter_mm, 3) for i, p in others.items()}
+    if mine != theirs:
+        raise ValueError(f"{folder}: its objects (id: diameter mm) {theirs} differ from {first}'s {mine}")
 
 
 class InfiniteDrawSampler(Sampler[DrawKey]):

@@ -148,7 +148,8 @@ def _version_row(manifest: dict[str, Any], earlier: dict[int, dict[str, Any]], a
     label = f"{manifest['name']}@{version}"
     if aliases.get(version):
         label = f"**{label}** ({', '.join(aliases[version])})"
-    data = f"`{config.get('data', {}).get('train_dir', '?')}`"
+    train_dir = config.get("data", {}).get("train_dir", "?")
+    data = ", ".join(f"`{d}`" for d in (train_dir if isinstance(train_dir, list) else [train_dir]))
     jitter = config.get("augment", {}).get("crop_jitter")
     if jitter:
         data += f", crop jitter {jitter}"

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from fcgf6d.geometry import random_rotation, rotation_about
 from fcgf6d.objects import ObjectModel
 from fcgf6d.optional import open3d
 from training.synth.config import LayoutConfig
@@ -19,7 +20,7 @@ from training.synth.config import LayoutConfig
 if TYPE_CHECKING:
     import open3d as o3d
 
-__all__ = ["Instance", "Layout", "Part", "procedural_texture", "random_rotation", "sample_layout"]
+__all__ = ["Instance", "Layout", "Part", "procedural_texture", "sample_layout"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,24 +68,6 @@ class Layout:
     instances: list[Instance]
     keep_out: np.ndarray
     centre: np.ndarray
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """Uniform random rotation (3, 3) float64 (normalised Gaussian quaternion)."""
-    q = rng.standard_normal(4)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _axis_angle(axis: Sequence[float] | np.ndarray, angle: float) -> np.ndarray:
-    R, _ = cv2.Rodrigues(np.asarray(axis, np.float64).reshape(3) * angle)
-    return R
 
 
 def _random_colour(rng: np.random.Generator) -> np.ndarray:
@@ -149,7 +132,7 @@ def _distractor(rng: np.random.Generator, cfg: LayoutConfig) -> tuple[np.ndarray
     else:
         mesh = o3d.geometry.TriangleMesh.create_cylinder(size() / 2.5, size(), resolution=32)
     v, f = _mesh_arrays(mesh)
-    v = v @ _axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi)).T
+    v = v @ rotation_about([0.0, 0.0, 1.0], rng.uniform(0, 2 * np.pi)).T
     v -= [(v[:, 0].max() + v[:, 0].min()) / 2, (v[:, 1].max() + v[:, 1].min()) / 2, v[:, 2].min()]
     return v, f
 
@@ -158,8 +141,8 @@ def _object_rotation(rng: np.random.Generator, cfg: LayoutConfig) -> np.ndarray:
     if rng.random() < cfg.free_rotation_prob:
         return random_rotation(rng)
     tilt_axis = np.array([*rng.standard_normal(2), 0.0])
-    tilt = _axis_angle(tilt_axis / max(np.linalg.norm(tilt_axis), 1e-9), np.deg2rad(rng.uniform(0, cfg.tilt_max_deg)))
-    return tilt @ _axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
+    tilt = rotation_about(tilt_axis, np.deg2rad(rng.uniform(0, cfg.tilt_max_deg)))
+    return tilt @ rotation_about([0.0, 0.0, 1.0], rng.uniform(0, 2 * np.pi))
 
 
 def _place(
@@ -189,7 +172,7 @@ def _room(rng: np.random.Generator, cfg: LayoutConfig, reach_mm: float) -> list[
         return parts
     floor_z = -rng.uniform(*cfg.table_height_mm)
     half = reach_mm + rng.uniform(*cfg.wall_margin_mm, size=4)  # -x, +x, -y, +y walls
-    spin = _axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
+    spin = rotation_about([0.0, 0.0, 1.0], rng.uniform(0, 2 * np.pi))
     x0, x1, y0, y1, z1 = -half[0], half[1], -half[2], half[3], floor_z + 3000.0
     floor = np.array([[x0, y0, floor_z], [x1, y0, floor_z], [x1, y1, floor_z], [x0, y1, floor_z]])
     walls = [  # corners, and the horizontal direction along the wall
