@@ -233,6 +233,12 @@ def test_view_roll_turns_the_crop_about_its_line_of_sight_and_the_pose_with_it(t
         assert np.allclose(np.linalg.norm(rolled.t), np.linalg.norm(plain.t), atol=1e-3)
         turned.append(np.degrees(np.arccos(np.clip((np.trace(rolled.R.T @ plain.R) - 1) / 2, -1, 1))))
     assert max(turned) > 20.0, turned
+    # A whole scene rolls about the optical axis: the pose's depth stays, its image position turns.
+    whole = PairDataset(tiny_samples, tiny_config(tiny_samples, augment__view_roll_deg=180.0, data__crop=False, **base), seed=5)
+    whole_plain = PairDataset(tiny_samples, tiny_config(tiny_samples, data__crop=False, **base), seed=5)
+    pair, ref = whole[DrawKey(0, 0, 0)], whole_plain[DrawKey(0, 0, 0)]
+    assert np.isclose(pair.t[2], ref.t[2], atol=1e-3) and np.isclose(np.hypot(*pair.t[:2]), np.hypot(*ref.t[:2]), atol=1e-3)
+    assert not np.allclose(pair.R, ref.R, atol=1e-2) and len(pair.positives) > 20
     with pytest.raises(ValueError, match="view_roll_deg"):
         tiny_config(tiny_samples, augment__view_roll_deg=200.0)
 

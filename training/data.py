@@ -121,10 +121,12 @@ def make_pair(
             centre = centre + _in_ball(rng, a.crop_jitter * pool.diameter_mm)
         keep = ((pts - centre.astype(np.float32)) ** 2).sum(1) <= np.float32(crop_factor * pool.diameter_mm) ** 2
         pts, cols, labels = pts[keep], cols[keep], labels[keep]
-        if augment and a.view_roll_deg > 0:
-            roll = rotation_about(centre, np.deg2rad(rng.uniform(-a.view_roll_deg, a.view_roll_deg)))
-            pts = (pts.astype(np.float64) @ roll.T).astype(np.float32)
-            R, t = roll @ R, roll @ t
+    if augment and a.view_roll_deg > 0:
+        # About the line of sight to the crop's centre; a whole scene rolls about the optical axis.
+        axis = centre if crop_factor is not None else np.array([0.0, 0.0, 1.0])
+        roll = rotation_about(axis, np.deg2rad(rng.uniform(-a.view_roll_deg, a.view_roll_deg)))
+        pts = (pts.astype(np.float64) @ roll.T).astype(np.float32)
+        R, t = roll @ R, roll @ t
     svox = voxelize(pts, d.voxel_mm, mode="random", rng=rng)
     vsel = sample_indices(svox.representative.shape[0], d.scene_points, rng)
     sel = svox.representative[vsel]
