@@ -21,7 +21,7 @@ RETIRED_SETTINGS: dict[str, Any] = {"recentre": False, "recentre_min_shift": 0.0
 class EstimatorConfig(BaseModel):
     """Run-time knobs of the estimator; preprocessing itself comes from the checkpoint.
 
-    The defaults are production's search (`lmo@20`): the one place they are written, with the
+    The defaults are production's search (`lmo@21`): the one place they are written, with the
     RANSAC knobs taken from `RegistrationConfig` and the proposal ones in `ProposalConfig`. A
     checkpoint's manifest (`estimator`) records what differs for that model, and the service's
     settings (`POSE_ESTIMATOR__*`) win over both, field by field. How each default was chosen, and

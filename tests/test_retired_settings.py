@@ -4,7 +4,7 @@ still loads, one that asks for the retired behaviour is refused by name (docs/es
 from __future__ import annotations
 
 import json
-from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -13,7 +13,12 @@ from fcgf6d.estimator_config import RETIRED_SETTINGS, EstimatorConfig, changed_s
 
 pytestmark = pytest.mark.unit
 
-BUNDLED_LMO = Path(__file__).resolve().parents[1] / "model_store" / "bundled" / "lmo" / "versions" / "20" / "manifest.json"
+
+def _production_manifest() -> dict[str, Any]:
+    """The bundled store's production LM-O manifest, whatever version it is."""
+    from model_store import ModelStore, default_root
+
+    return json.loads((ModelStore(default_root()).resolve("lmo@production").path / "manifest.json").read_text())
 
 
 @pytest.mark.parametrize("name", sorted(RETIRED_SETTINGS))
@@ -40,7 +45,7 @@ def test_sampled_crop_manifests_are_refused_and_full_ones_load() -> None:
     """The bundled manifest loads; the same preprocessing without `crop_resolution` (as manifests
     before it were written, measured on sampled crops) is refused, naming the retired crops;
     whole-scene checkpoints (no crop_factor) never cut crops and load."""
-    manifest = json.loads(BUNDLED_LMO.read_text())
+    manifest = _production_manifest()
     assert manifest_preprocess(manifest).crop_resolution == "full"
     older = {**manifest, "preprocess": {k: v for k, v in manifest["preprocess"].items() if k != "crop_resolution"}}
     with pytest.raises(ValueError, match="'sampled' detection crops, retired"):
