@@ -107,7 +107,7 @@ def make_pair(
     if augment and a.object_rotation_prob > 0 and rng.random() < a.object_rotation_prob:
         # The input turns by Q and the pose by Q^T: the object sits where it did in the scene.
         turn = random_rotation(rng)
-        obj_pts = (obj_pts.astype(np.float64) @ turn.T).astype(np.float32)
+        obj_pts = transform_points(obj_pts, turn, np.zeros(3))
         R = R @ turn.T
     if augment and a.color_jitter:
         obj_cols = color_jitter(obj_cols, rng, a.brightness, a.contrast, a.saturation, a.hue)
@@ -125,7 +125,7 @@ def make_pair(
         # About the line of sight to the crop's centre; a whole scene rolls about the optical axis.
         axis = centre if crop_factor is not None else np.array([0.0, 0.0, 1.0])
         roll = rotation_about(axis, np.deg2rad(rng.uniform(-a.view_roll_deg, a.view_roll_deg)))
-        pts = (pts.astype(np.float64) @ roll.T).astype(np.float32)
+        pts = transform_points(pts, roll, np.zeros(3))
         R, t = roll @ R, roll @ t
     svox = voxelize(pts, d.voxel_mm, mode="random", rng=rng)
     vsel = sample_indices(svox.representative.shape[0], d.scene_points, rng)
